@@ -1,0 +1,606 @@
+"""The option hierarchy H (paper Sec. II.B) and the option-learning MDP (Sec. III.C).
+
+A :class:`Hierarchy` is a pytree of levels. Level 0 is the primitive actions
+(implicit, ``num_primitives`` of them); ``levels[0]`` is level 1, whose options
+choose primitive actions; ``levels[n-1]`` (level n) chooses among the options
+of level n-1. Each level is an :class:`OptionSet`: K options sharing a source
+and a target object, their hypotheses (termination sets, Eq. 5) and the
+stacked parameters of an :class:`hypejax.networks.OptionSetPolicy`.
+
+Objects are located by a :class:`Perception`: a slice of the env's
+perfect-perception state vector, a learned extractor (any
+``fn(params, obs) -> float[2]``, e.g. the CNNs of ``hypejax/extractors.py``),
+or the abstract primitive-action object, whose "position" is
+``(last primitive action, 0)``.
+
+:func:`act` runs a top-level option for one env step down to a primitive
+action; :class:`OptionEnv` turns "learn option set K at level n" into an MDP of
+the env API (:mod:`envs.core`) that the generic PPO can train.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import Box, Environment
+from hypejax import rewards
+from hypejax.networks import NUM_FEATURES, object_features, option_observation
+from hypejax.proposal import Hypotheses
+
+PERCEPTION_KINDS = ("state", "extractor", "action")
+
+
+# ------------------------------------------------------------------ perception
+@struct.dataclass
+class Perception:
+    """Where an object's (row, col) position comes from.
+
+    kind: static, one of ``"state"`` (``obs[start:start + 2]`` of a flat
+      state vector), ``"extractor"`` (``extractor(params, obs) -> float[2]``)
+      or ``"action"`` (the abstract primitive-action object).
+    params: pytree of the extractor (e.g. CNN weights); None otherwise.
+    """
+
+    kind: str = struct.field(pytree_node=False, default="state")
+    start: int = struct.field(pytree_node=False, default=0)
+    extractor: Callable | None = struct.field(pytree_node=False, default=None)
+    params: Any = None
+
+    @property
+    def abstract(self) -> bool:
+        return self.kind == "action"
+
+
+def state_slice(start: int) -> Perception:
+    """Perfect perception: the object is ``obs[start:start+2]`` (row, col)."""
+    if not isinstance(start, int) or start < 0:
+        raise ValueError(f"start must be a non-negative int, got {start!r}")
+    return Perception(kind="state", start=start)
+
+
+def learned(extractor: Callable, params: Any) -> Perception:
+    """A learned object extractor ``extractor(params, obs) -> float[2]`` (row,
+    col pixels). ``extractor`` must be a pure, hashable callable (a module-level
+    function or a ``functools.partial`` of one); ``params`` is its pytree."""
+    if not callable(extractor):
+        raise TypeError(f"extractor must be callable, got {type(extractor).__name__}")
+    return Perception(kind="extractor", extractor=extractor, params=params)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtractorFn:
+    """``fn(params, obs) -> float32[2]`` running a CNN of
+    :mod:`hypejax.extractors` on one frame ``obs`` [H, W]. A frozen dataclass,
+    so equal configs hash equal and share compiled code."""
+
+    config: Any = None
+
+    def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
+        from hypejax import extractors  # imported lazily: optional stage
+
+        config = self.config if self.config is not None else extractors.ExtractorConfig()
+        return extractors.apply_extractor(params, jnp.asarray(obs)[None], config)[0]
+
+
+def from_extractor(params: Any, config: Any = None) -> Perception:
+    """Perception by a learned CNN of :mod:`hypejax.extractors` (``params`` from
+    object discovery, ``config`` its ``ExtractorConfig``; None = default)."""
+    return learned(ExtractorFn(config), params)
+
+
+def primitive_actions() -> Perception:
+    """The abstract primitive-action object; its position is (last action, 0)."""
+    return Perception(kind="action")
+
+
+def locate(perception: Perception, obs: jax.Array, last_action: jax.Array) -> jax.Array:
+    """Position of the object seen by ``perception``: float32[2].
+
+    ``obs`` is one (unbatched) base-env observation; ``last_action`` int32[]
+    is the previous primitive action (used by the abstract action object).
+    """
+    if perception.kind == "state":
+        obs = jnp.asarray(obs)
+        if obs.ndim != 1 or obs.shape[0] < perception.start + 2:
+            raise ValueError(
+                f"state perception obs[{perception.start}:{perception.start + 2}] needs a "
+                f"flat state vector, got obs of shape {obs.shape}"
+            )
+        return obs[perception.start : perception.start + 2].astype(jnp.float32)
+    if perception.kind == "extractor":
+        pos = jnp.asarray(perception.extractor(perception.params, obs), jnp.float32)
+        if pos.shape != (2,):
+            raise ValueError(f"extractor must return a (row, col) of shape (2,), got {pos.shape}")
+        return pos
+    if perception.kind == "action":
+        return jnp.stack([jnp.asarray(last_action, jnp.float32), jnp.float32(0.0)])
+    raise ValueError(f"unknown perception kind {perception.kind!r}; expected {PERCEPTION_KINDS}")
+
+
+# ------------------------------------------------------------------ levels
+@struct.dataclass
+class OptionSet:
+    """One level of the hierarchy: K options moving ``target`` via ``source``.
+
+    Attributes:
+      source, target: :class:`Perception` of the two objects (Sec. III.B: the
+        option sees only [phi_src, phi_tar]).
+      hypotheses: the K hypothesised displacements and tolerances (Eq. 5).
+      params: variables of ``policy`` (stacked over K).
+      policy: static; a flax module mapping ``[one_hot(k), features]`` to
+        ``(logits over num_actions, value)``, normally an ``OptionSetPolicy``.
+      num_actions: static; the number of options (or primitives) one level down.
+      duration: static; a chosen lower option is held this many steps (the
+        original re-chose every step: 1).
+      interrupt: static; also re-choose as soon as the held lower option's
+        termination set (Eq. 5) was reached on the last transition.
+      pos_scale, vel_scale: static feature scales (see ``object_features``).
+      name: static label (e.g. "paddle").
+    """
+
+    source: Perception
+    target: Perception
+    hypotheses: Hypotheses
+    params: Any
+    policy: nn.Module = struct.field(pytree_node=False)
+    num_actions: int = struct.field(pytree_node=False)
+    duration: int = struct.field(pytree_node=False, default=1)
+    interrupt: bool = struct.field(pytree_node=False, default=False)
+    pos_scale: float = struct.field(pytree_node=False, default=84.0)
+    vel_scale: float = struct.field(pytree_node=False, default=4.0)
+    name: str = struct.field(pytree_node=False, default="")
+
+    @property
+    def num_options(self) -> int:
+        return self.hypotheses.num
+
+    def logits(self, k: jax.Array, src, tar, src_prev, tar_prev) -> jax.Array:
+        """Logits float32[num_actions] of option k given object positions."""
+        feats = object_features(src, tar, src_prev, tar_prev, self.pos_scale, self.vel_scale)
+        logits, _ = self.policy.apply(self.params, option_observation(k, self.num_options, feats))
+        return logits
+
+
+def option_set(
+    source: Perception,
+    target: Perception,
+    hypotheses: Hypotheses,
+    policy: nn.Module,
+    params: Any,
+    num_actions: int,
+    **static: Any,
+) -> OptionSet:
+    """Build and check an :class:`OptionSet` (see its attributes)."""
+    if not isinstance(hypotheses, Hypotheses):
+        raise TypeError(f"hypotheses must be a Hypotheses, got {type(hypotheses).__name__}")
+    if hypotheses.num < 1:
+        raise ValueError(
+            f"an option set needs at least one hypothesis; got none ({hypotheses.reason})"
+        )
+    if target.abstract:
+        raise ValueError("the target of an option set must be a located object, not 'action'")
+    if getattr(policy, "num_options", hypotheses.num) != hypotheses.num:
+        raise ValueError(
+            f"policy has {policy.num_options} heads but there are {hypotheses.num} hypotheses"
+        )
+    if num_actions < 1:
+        raise ValueError(f"num_actions must be >= 1, got {num_actions}")
+    if static.get("duration", 1) < 1:
+        raise ValueError(f"duration must be >= 1, got {static['duration']}")
+    return OptionSet(
+        source=source, target=target, hypotheses=hypotheses, params=params,
+        policy=policy, num_actions=num_actions, **static,
+    )
+
+
+@struct.dataclass
+class Hierarchy:
+    """Option hierarchy [Omega_1, ..., Omega_n] over ``num_primitives`` actions."""
+
+    levels: tuple = ()
+    num_primitives: int = struct.field(pytree_node=False, default=1)
+
+    @property
+    def depth(self) -> int:
+        return len(self.levels)
+
+    @property
+    def num_top(self) -> int:
+        """Options (or primitives, for an empty hierarchy) of the top level."""
+        return self.levels[-1].num_options if self.levels else self.num_primitives
+
+    def add(self, level: OptionSet) -> "Hierarchy":
+        """A new hierarchy with ``level`` on top (checked like :func:`hierarchy`)."""
+        return hierarchy(self.num_primitives, tuple(self.levels) + (level,))
+
+
+def hierarchy(num_primitives: int, levels: tuple = ()) -> Hierarchy:
+    """Build and check a :class:`Hierarchy`: level i+1 must choose among the
+    options of level i (``levels[i].num_actions``), level 1 among primitives."""
+    if not isinstance(num_primitives, int) or num_primitives < 1:
+        raise ValueError(f"num_primitives must be a positive int, got {num_primitives!r}")
+    below = num_primitives
+    for i, lvl in enumerate(levels):
+        if not isinstance(lvl, OptionSet):
+            raise TypeError(f"level {i + 1} must be an OptionSet, got {type(lvl).__name__}")
+        if lvl.num_actions != below:
+            raise ValueError(
+                f"level {i + 1} chooses among {lvl.num_actions} actions but level {i} "
+                f"has {below} options"
+            )
+        below = lvl.num_options
+    return Hierarchy(levels=tuple(levels), num_primitives=num_primitives)
+
+
+@struct.dataclass
+class HState:
+    """Execution state of a hierarchy (one env; vmap for many).
+
+    prev_src, prev_tar: float32[n, 2] positions at the previous step (for
+      velocities; equal to the current ones after :func:`init_hstate`).
+    choice: int32[n] the lower option (primitive for level 1) held by level i+1.
+    for_option: int32[n] the option of level i+1 that made that choice.
+    counter: int32[n] steps the choice has run; -1 = nothing held.
+    last_action: int32[] the previous primitive action.
+    """
+
+    prev_src: jax.Array
+    prev_tar: jax.Array
+    choice: jax.Array
+    for_option: jax.Array
+    counter: jax.Array
+    last_action: jax.Array
+
+
+def _positions(h: Hierarchy, obs: jax.Array, last_action: jax.Array):
+    src = [locate(l.source, obs, last_action) for l in h.levels]
+    tar = [locate(l.target, obs, last_action) for l in h.levels]
+    stack = lambda xs: jnp.stack(xs) if xs else jnp.zeros((0, 2), jnp.float32)
+    return stack(src), stack(tar)
+
+
+def init_hstate(h: Hierarchy, obs: jax.Array, last_action: Any = 0) -> HState:
+    """Fresh execution state at the first observation ``obs`` of an episode."""
+    last_action = jnp.asarray(last_action, jnp.int32)
+    src, tar = _positions(h, obs, last_action)
+    n = h.depth
+    return HState(
+        prev_src=src,
+        prev_tar=tar,
+        choice=jnp.zeros((n,), jnp.int32),
+        for_option=jnp.zeros((n,), jnp.int32),
+        counter=jnp.full((n,), -1, jnp.int32),
+        last_action=last_action,
+    )
+
+
+def _check_option(option: Any) -> jax.Array:
+    if jnp.shape(option) != ():
+        raise ValueError(f"option must be a scalar index, got shape {jnp.shape(option)}; vmap for batches")
+    if not jnp.issubdtype(jnp.result_type(option), jnp.integer):
+        raise TypeError(f"option must be an integer, got dtype {jnp.result_type(option)}")
+    return jnp.asarray(option, jnp.int32)
+
+
+def act(
+    key: jax.Array,
+    h: Hierarchy,
+    hstate: HState,
+    obs: jax.Array,
+    option: Any,
+    greedy: bool = False,
+) -> tuple[jax.Array, HState]:
+    """Execute top-level ``option`` for one env step: ``(primitive int32[], hstate)``.
+
+    Runs down the chain: level n's policy with option ``option`` picks an
+    option of level n-1, whose policy picks one of level n-2, ..., until
+    level 1 picks a primitive action. A level re-chooses when its held choice
+    has run ``duration`` steps, when the option above it changed, when
+    nothing is held yet, or (``interrupt``) when the held lower option's
+    termination set was reached on the last transition; otherwise it keeps
+    its choice. ``greedy`` (static) takes argmax instead of sampling.
+    With an empty hierarchy ``option`` is the primitive action.
+    """
+    option = _check_option(option)
+    n = h.depth
+    if hstate.choice.shape != (n,):
+        raise ValueError(f"hstate is for a hierarchy of depth {hstate.choice.shape[0]}, not {n}")
+    src, tar = _positions(h, obs, hstate.last_action)
+    keys = jax.random.split(key, max(n, 1))
+    opt = option
+    choice, for_option, counter = [None] * n, [None] * n, [None] * n
+    for i in reversed(range(n)):
+        lvl = h.levels[i]
+        logits = lvl.logits(opt, src[i], tar[i], hstate.prev_src[i], hstate.prev_tar[i])
+        new = jnp.argmax(logits) if greedy else jax.random.categorical(keys[i], logits)
+        new = new.astype(jnp.int32)
+        held, count = hstate.choice[i], hstate.counter[i]
+        rechoose = (count < 0) | (count >= lvl.duration) | (hstate.for_option[i] != opt)
+        if lvl.interrupt and i > 0:
+            below = h.levels[i - 1]
+            done = rewards.terminated(hstate.prev_tar[i - 1], tar[i - 1], below.hypotheses, held)
+            rechoose = rechoose | ((count > 0) & done)
+        choice[i] = jnp.where(rechoose, new, held)
+        counter[i] = jnp.where(rechoose, 1, count + 1).astype(jnp.int32)
+        for_option[i] = opt
+        opt = choice[i]
+    stack = lambda xs: jnp.stack(xs) if xs else jnp.zeros((0,), jnp.int32)
+    new_state = HState(
+        prev_src=src,
+        prev_tar=tar,
+        choice=stack(choice),
+        for_option=stack(for_option),
+        counter=stack(counter),
+        last_action=opt,
+    )
+    return opt, new_state
+
+
+# ------------------------------------------------------------ option MDP
+@dataclasses.dataclass(frozen=True)
+class OptionEnvConfig:
+    """Static configuration of :class:`OptionEnv`.
+
+    Attributes:
+      switch_every: the active option k is redrawn uniformly every this many
+        steps (Sec. III.C: run pi_k for a fixed duration, switch at random).
+      eps_prox: proximity threshold of E in pixels (Eq. 2).
+      cp_tol: tolerance of the online changepoint rule C (pixels/step, see
+        ``rewards.motion_change``).
+      use_eligibility, use_changepoint: keep the E / C factors of Eq. (6);
+        with both False the reward is the termination indicator B_k alone.
+      abstract_eligibility: for the primitive-action source, ``"always"``
+        (E = 1) or ``"action_change"`` (E = the action differs from the
+        previous one: the changepoints of the abstract source, Sec. III.A).
+      greedy_below: lower levels act greedily instead of sampling.
+    """
+
+    switch_every: int = 50
+    eps_prox: float = 8.0
+    cp_tol: float = 0.5
+    use_eligibility: bool = True
+    use_changepoint: bool = True
+    abstract_eligibility: str = "always"
+    greedy_below: bool = False
+    pos_scale: float = 84.0
+    vel_scale: float = 4.0
+
+    def __post_init__(self):
+        if self.switch_every < 1:
+            raise ValueError(f"switch_every must be >= 1, got {self.switch_every}")
+        if self.abstract_eligibility not in ("always", "action_change"):
+            raise ValueError(
+                "abstract_eligibility must be 'always' or 'action_change', "
+                f"got {self.abstract_eligibility!r}"
+            )
+
+
+@struct.dataclass
+class OptionEnvParams:
+    """Pytree parameters of :class:`OptionEnv`: the base env's params, the
+    fixed hierarchy below the level being learned, and that level's objects
+    and hypotheses."""
+
+    base: Any
+    hierarchy: Hierarchy
+    source: Perception
+    target: Perception
+    hypotheses: Hypotheses
+
+
+@struct.dataclass
+class OptionEnvState:
+    """base_state/base_obs: the base env's; hstate: of the hierarchy below;
+    k: active option int32[]; k_steps: steps since k was drawn; prev_src,
+    prev_tar: float32[2] positions one step earlier; last_action: int32[]
+    previous primitive action; time: int32[] steps in this episode."""
+
+    base_state: Any
+    base_obs: jax.Array
+    hstate: HState
+    k: jax.Array
+    k_steps: jax.Array
+    prev_src: jax.Array
+    prev_tar: jax.Array
+    last_action: jax.Array
+    time: jax.Array
+
+
+class OptionEnv(Environment):
+    """The MDP "learn the K options of a new level on top of ``hierarchy``".
+
+    * action: int32[], an option of the hierarchy's top level (a primitive
+      action when the hierarchy is empty);
+    * observation: float32[K + 2L] = ``[one_hot(k), psi(src, tar)]``
+      (``object_features``), the input of an ``OptionSetPolicy``;
+    * reward: intrinsic reward of the active option k (Eq. 6), computed on the
+      transition before any auto-reset;
+    * terminated / truncated: those of the base env, passed through (a switch
+      of k does not end an episode); ``info`` holds ``extrinsic_reward``,
+      ``option`` (the k that was rewarded), ``hits`` (bool[K], B_k for all k),
+      ``primitive_action`` and ``base_info``.
+
+    Every step of this MDP is one base-env step: the level being learned
+    re-chooses every step (as the original); levels below keep their own
+    ``duration``. The env object holds static configuration; everything with
+    arrays lives in :class:`OptionEnvParams` (``default_params`` returns the
+    params given at construction). Equality is identity, so two OptionEnvs
+    never share compiled code through their defaults.
+    """
+
+    params_cls = OptionEnvParams
+    state_cls = OptionEnvState
+    env_name = "OptionEnv"
+
+    def __init__(
+        self,
+        base_env: Environment,
+        params: OptionEnvParams,
+        config: OptionEnvConfig = OptionEnvConfig(),
+    ):
+        super().__init__(obs_kind="state")
+        if not isinstance(base_env, Environment):
+            raise TypeError(f"base_env must be an envs.core.Environment, got {type(base_env).__name__}")
+        if not isinstance(params, OptionEnvParams):
+            raise TypeError(f"params must be OptionEnvParams, got {type(params).__name__}")
+        if params.hypotheses.num < 1:
+            raise ValueError(f"no hypotheses to learn: {params.hypotheses.reason}")
+        if params.target.abstract:
+            raise ValueError("the target object must be located, not 'action'")
+        self.base_env = base_env
+        self.config = config
+        self._default = params
+        self.num_options = params.hypotheses.num
+        self._num_actions = params.hierarchy.num_top
+        if params.hierarchy.num_primitives != base_env.num_actions:
+            raise ValueError(
+                f"hierarchy is over {params.hierarchy.num_primitives} primitives but "
+                f"{base_env.name} has {base_env.num_actions} actions"
+            )
+
+    __hash__ = object.__hash__
+
+    def __eq__(self, other: object) -> bool:
+        return self is other
+
+    def __repr__(self) -> str:
+        return f"OptionEnv({self.base_env!r}, K={self.num_options}, actions={self._num_actions})"
+
+    @property
+    def name(self) -> str:
+        return f"OptionEnv[{self.base_env.name}]"
+
+    @property
+    def default_params(self) -> OptionEnvParams:
+        return self._default
+
+    @property
+    def num_actions(self) -> int:
+        return self._num_actions
+
+    @property
+    def obs_size(self) -> int:
+        return self.num_options + 2 * NUM_FEATURES
+
+    def state_space(self, params: Any) -> Box:
+        return Box(-jnp.inf, jnp.inf, (self.obs_size,), jnp.float32)
+
+    def _check_params(self, params: Any) -> OptionEnvParams:
+        params = super()._check_params(params)
+        if params.hypotheses.means.shape[0] != self.num_options:
+            raise ValueError(
+                f"{self.name} was built for {self.num_options} options, params have "
+                f"{params.hypotheses.means.shape[0]} hypotheses"
+            )
+        if params.hierarchy.num_top != self._num_actions:
+            raise ValueError(
+                f"{self.name} was built for {self._num_actions} actions, the params' "
+                f"hierarchy has {params.hierarchy.num_top}"
+            )
+        return params
+
+    # ------------------------------------------------------------ dynamics
+    def _draw_k(self, key: jax.Array) -> jax.Array:
+        return jax.random.randint(key, (), 0, self.num_options, dtype=jnp.int32)
+
+    def reset_env(self, key: jax.Array, params: OptionEnvParams) -> OptionEnvState:
+        key_base, key_k = jax.random.split(key)
+        base_obs, base_state = self.base_env.reset(key_base, params.base)
+        last = jnp.int32(0)
+        src = locate(params.source, base_obs, last)
+        tar = locate(params.target, base_obs, last)
+        return OptionEnvState(
+            base_state=base_state,
+            base_obs=base_obs,
+            hstate=init_hstate(params.hierarchy, base_obs, last),
+            k=self._draw_k(key_k),
+            k_steps=jnp.int32(0),
+            prev_src=src,
+            prev_tar=tar,
+            last_action=last,
+            time=jnp.int32(0),
+        )
+
+    def step_env(self, key, state: OptionEnvState, action, params: OptionEnvParams):
+        cfg = self.config
+        key_act, key_step, key_k = jax.random.split(key, 3)
+        src_t = locate(params.source, state.base_obs, state.last_action)
+        tar_t = locate(params.target, state.base_obs, state.last_action)
+        if params.hierarchy.depth:
+            prim, hstate = act(
+                key_act, params.hierarchy, state.hstate, state.base_obs, action, cfg.greedy_below
+            )
+        else:
+            prim, hstate = action, state.hstate.replace(last_action=action)
+        # step_env, not step: the reward needs the true next state, and the
+        # auto-reset is done once, by Environment.step, for this wrapper.
+        base_state, r_ext, term, trunc, base_info = self.base_env.step_env(
+            key_step, state.base_state, prim, params.base
+        )
+        base_obs = self.base_env.observe(base_state, params.base)
+        tar_tp1 = locate(params.target, base_obs, prim)
+
+        if not cfg.use_eligibility:
+            e = jnp.bool_(True)
+        elif params.source.abstract:
+            e = (
+                jnp.bool_(True)
+                if cfg.abstract_eligibility == "always"
+                else prim != state.last_action
+            )
+        else:
+            e = rewards.eligible(src_t, tar_t, cfg.eps_prox)
+        c = (
+            rewards.motion_change(state.prev_tar, tar_t, tar_tp1, cfg.cp_tol)
+            if cfg.use_changepoint
+            else jnp.bool_(True)
+        )
+        hits = rewards.terminated(tar_t, tar_tp1, params.hypotheses)
+        # Eq. (6) with E already decided above (a boolean E passes through).
+        reward = rewards.intrinsic_reward(
+            e, tar_t, tar_tp1, c, params.hypotheses, state.k, cfg.eps_prox
+        )
+
+        switch = state.k_steps + 1 >= cfg.switch_every
+        k = jnp.where(switch, self._draw_k(key_k), state.k)
+        k_steps = jnp.where(switch, 0, state.k_steps + 1).astype(jnp.int32)
+        new_state = OptionEnvState(
+            base_state=base_state,
+            base_obs=base_obs,
+            hstate=hstate,
+            k=k,
+            k_steps=k_steps,
+            prev_src=src_t,
+            prev_tar=tar_t,
+            last_action=jnp.asarray(prim, jnp.int32),
+            time=state.time + 1,
+        )
+        info = {
+            "extrinsic_reward": jnp.asarray(r_ext, jnp.float32),
+            "option": state.k,
+            "hits": hits,
+            "primitive_action": jnp.asarray(prim, jnp.int32),
+            "base_info": base_info,
+        }
+        return new_state, reward, term, trunc, info
+
+    def state_obs(self, state: OptionEnvState, params: OptionEnvParams) -> jax.Array:
+        src = locate(params.source, state.base_obs, state.last_action)
+        tar = locate(params.target, state.base_obs, state.last_action)
+        feats = object_features(
+            src, tar, state.prev_src, state.prev_tar, self.config.pos_scale, self.config.vel_scale
+        )
+        return option_observation(state.k, self.num_options, feats)
+
+    def render(self, state: OptionEnvState, params: Any = None) -> jax.Array:
+        params = self._check_params(params)
+        return self.base_env.render(state.base_state, params.base)
+
+    def true_positions(self, state: OptionEnvState) -> dict[str, jax.Array]:
+        return self.base_env.true_positions(state.base_state)

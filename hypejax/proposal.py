@@ -1,0 +1,419 @@
+"""Hypothesis proposal (paper Sec. III.B, Eq. 5).
+
+Given a target object's trajectory and the correlated interactions between a
+source and the target (changepoint ``c[t]`` and eligible ``e[t]`` both true),
+the single-step displacements ``target[t+1] - target[t]`` at those transitions
+are clustered with a Dirichlet-process Gaussian mixture. Every cluster with at
+least ``min_count`` (the paper's n_DPGMM) points becomes one hypothesis
+``p_k``: "the source can move the target by ``p_k`` in one step". The
+termination set of option k is (Eq. 5)
+
+    beta_k = {(s, s') : || phi_tar(s') - phi_tar(s) - p_k || <= eps_k}.
+
+Index convention (shared with the changepoint and interaction modules):
+transition ``t`` is ``x[t] -> x[t+1]``; ``c[t]`` / ``e[t]`` refer to it, so the
+last entry of a length-T vector has no displacement and is ignored.
+
+This stage runs on the host (scikit-learn); its output is a pytree that the
+jitted stages (rewards, hierarchy) consume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import BayesianGaussianMixture
+
+from hypejax.interactions import proximity_eligible
+
+
+@struct.dataclass
+class Hypotheses:
+    """K hypothesised displacements of a target object, sorted by count.
+
+    Attributes:
+      means: float32[K, D] hypothesised one-step displacement p_k (pixels per
+        step for objects, D = 2 as (row, col); reward units for the reward
+        hypothesis, D = 1).
+      eps: float32[K] termination tolerance eps_k (same units as ``means``).
+      counts: int32[K] number of correlated interactions assigned to cluster k.
+      reason: static; empty when K > 0, otherwise why there is no hypothesis.
+      diagnostics: static tuple of ``(name, value)`` pairs (numbers of points,
+        dropped clusters, ...). Static so that a ``Hypotheses`` can be passed
+        to jitted code; it is hashable.
+    """
+
+    means: jnp.ndarray
+    eps: jnp.ndarray
+    counts: jnp.ndarray
+    reason: str = struct.field(pytree_node=False, default="")
+    diagnostics: tuple = struct.field(pytree_node=False, default=())
+
+    @property
+    def num(self) -> int:
+        """K, the number of hypotheses."""
+        return int(self.means.shape[0])
+
+    def diag(self) -> dict[str, Any]:
+        return dict(self.diagnostics)
+
+
+def make_hypotheses(means: Any, eps: Any, counts: Any | None = None) -> Hypotheses:
+    """Hand-made hypotheses (tests, hand-specified options).
+
+    ``means`` float[K, D], ``eps`` float[K] or a scalar broadcast to K.
+    """
+    means = jnp.asarray(means, jnp.float32)
+    if means.ndim != 2:
+        raise ValueError(f"means must have shape [K, D], got {means.shape}")
+    k = means.shape[0]
+    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (k,))
+    if counts is None:
+        counts = jnp.zeros((k,), jnp.int32)
+    counts = jnp.asarray(counts, jnp.int32)
+    if counts.shape != (k,):
+        raise ValueError(f"counts must have shape ({k},), got {counts.shape}")
+    return Hypotheses(means=means, eps=eps, counts=counts)
+
+
+@dataclasses.dataclass(frozen=True)
+class ProposalConfig:
+    """Static configuration of :func:`propose`.
+
+    Attributes:
+      n_components: upper bound on DP-GMM components (original 10).
+      min_count: n_DPGMM, the minimum points a cluster needs to become a
+        hypothesis (original 15-20).
+      eps_scale: eps_k = max(eps_floor, eps_scale * sqrt(var_row + var_col)),
+        i.e. a multiple of the cluster's RMS radius in pixels.
+      eps_floor: lower bound of eps_k in pixels; displacements of a
+        pixel-quantised object often have zero variance.
+      disjoint: if True, cap eps_k at half the distance to the nearest other
+        mean so that the termination sets of different options do not overlap.
+      eps_prox: proximity threshold (pixels, Eq. 2) used only when
+        ``eligible`` is not given.
+      max_iter: variational EM iterations of the DP-GMM.
+      weight_concentration_prior: the DP concentration gamma (None: sklearn's
+        default 1 / n_components).
+    """
+
+    n_components: int = 10
+    min_count: int = 15
+    eps_scale: float = 2.0
+    eps_floor: float = 0.5
+    disjoint: bool = True
+    eps_prox: float = 8.0
+    max_iter: int = 500
+    weight_concentration_prior: float | None = None
+
+    def __post_init__(self):
+        if self.n_components < 1:
+            raise ValueError(f"n_components must be >= 1, got {self.n_components}")
+        if self.min_count < 1:
+            raise ValueError(f"min_count must be >= 1, got {self.min_count}")
+        if self.eps_scale < 0 or self.eps_floor < 0:
+            raise ValueError("eps_scale and eps_floor must be >= 0")
+
+
+def _empty(dim: int, reason: str, diagnostics: dict[str, Any]) -> Hypotheses:
+    return Hypotheses(
+        means=jnp.zeros((0, dim), jnp.float32),
+        eps=jnp.zeros((0,), jnp.float32),
+        counts=jnp.zeros((0,), jnp.int32),
+        reason=reason,
+        diagnostics=tuple(sorted(diagnostics.items())),
+    )
+
+
+def _as_traj(x: Any, name: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 2:
+        raise ValueError(f"{name} must have shape [T, 2] (row, col), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} contains non-finite values")
+    return x
+
+
+def _as_mask(x: Any, name: str, t: int) -> np.ndarray:
+    x = np.asarray(x)
+    if x.shape != (t,):
+        raise ValueError(f"{name} must have shape ({t},), got {x.shape}")
+    if x.dtype != np.bool_:
+        raise TypeError(f"{name} must be a boolean vector, got dtype {x.dtype}")
+    return x
+
+
+def _tolerances(means: np.ndarray, var: np.ndarray, config: ProposalConfig) -> np.ndarray:
+    eps = np.maximum(config.eps_floor, config.eps_scale * np.sqrt(var.sum(axis=1)))
+    if config.disjoint and len(means) > 1:
+        d = np.linalg.norm(means[:, None, :] - means[None, :, :], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        eps = np.minimum(eps, 0.5 * d.min(axis=1))
+    return eps
+
+
+def cluster_displacements(
+    displacements: Any, config: ProposalConfig, seed: int
+) -> Hypotheses:
+    """DP-GMM clustering of displacement vectors float[N, D] (Sec. III.B).
+
+    The DP-GMM decides the partition (``predict``); each kept cluster's mean
+    and variance are the empirical moments of its points. (The variational
+    posterior means are shrunk towards the global mean by
+    beta0 / (beta0 + n_k), a bias of ~0.1 px for clusters of 15 points.)
+    Clusters are sorted by count (descending), ties by mean.
+    """
+    x = np.asarray(displacements, dtype=np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"displacements must have shape [N, D], got {x.shape}")
+    n, dim = x.shape
+    diag: dict[str, Any] = {"num_points": int(n)}
+    if n == 0:
+        return _empty(dim, "no correlated interactions (e * c is never 1)", diag)
+    if n < config.min_count:
+        return _empty(
+            dim,
+            f"only {n} correlated interactions, fewer than min_count={config.min_count}",
+            diag,
+        )
+    # Pixel-quantised displacements repeat a lot; more components than
+    # distinct points only makes the k-means initialisation degenerate.
+    n_distinct = len(np.unique(x, axis=0))
+    n_comp = min(config.n_components, n_distinct)
+    if n_distinct == 1:
+        labels = np.zeros(n, dtype=np.int64)
+    else:
+        gmm = BayesianGaussianMixture(
+            n_components=n_comp,
+            weight_concentration_prior_type="dirichlet_process",
+            weight_concentration_prior=config.weight_concentration_prior,
+            covariance_type="diag",
+            max_iter=config.max_iter,
+            random_state=seed,
+        )
+        with warnings.catch_warnings():
+            # Non-convergence is reported in diagnostics["converged"] instead.
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            labels = gmm.fit(x).predict(x)
+        diag["converged"] = bool(gmm.converged_)
+    ids, counts = np.unique(labels, return_counts=True)
+    keep = counts >= config.min_count
+    diag["num_clusters"] = int(len(ids))
+    diag["num_dropped"] = int((~keep).sum())
+    diag["points_dropped"] = int(counts[~keep].sum())
+    if not keep.any():
+        return _empty(
+            dim,
+            f"{len(ids)} clusters of {n} points, none with >= min_count={config.min_count}",
+            diag,
+        )
+    ids, counts = ids[keep], counts[keep]
+    means = np.stack([x[labels == i].mean(axis=0) for i in ids])
+    var = np.stack([x[labels == i].var(axis=0) for i in ids])
+    order = np.lexsort(tuple(means.T[::-1]) + (-counts,))
+    means, var, counts = means[order], var[order], counts[order]
+    eps = _tolerances(means, var, config)
+    return Hypotheses(
+        means=jnp.asarray(means, jnp.float32),
+        eps=jnp.asarray(eps, jnp.float32),
+        counts=jnp.asarray(counts, jnp.int32),
+        reason="",
+        diagnostics=tuple(sorted(diag.items())),
+    )
+
+
+def correlated_displacements(
+    target: Any, changepoints: Any, eligible: Any
+) -> np.ndarray:
+    """Displacements target[t+1] - target[t] at t with c[t] & e[t]: float[N, 2].
+
+    ``target`` float[T, 2]; ``changepoints``, ``eligible`` bool[T]. The last
+    transition index T-1 has no successor and is ignored.
+    """
+    tar = _as_traj(target, "target")
+    t = tar.shape[0]
+    c = _as_mask(changepoints, "changepoints", t)
+    e = _as_mask(eligible, "eligible", t)
+    ci = np.flatnonzero((c & e)[: max(t - 1, 0)])
+    return tar[ci + 1] - tar[ci]
+
+
+def propose(
+    source: Any | None,
+    target: Any,
+    changepoints: Any,
+    eligible: Any | None,
+    config: ProposalConfig = ProposalConfig(),
+    seed: int = 0,
+) -> Hypotheses:
+    """Propose hypotheses p_k about how ``source`` moves ``target`` (Eq. 5).
+
+    Args:
+      source: float[T, 2] source object positions (row, col) in pixels, or
+        None for an abstract source (primitive actions); only used to compute
+        eligibility when ``eligible`` is None (Eq. 2, ``config.eps_prox``).
+      target: float[T, 2] target object positions (row, col) in pixels.
+      changepoints: bool[T], c[t] = motion of the target changes at
+        transition t (x[t] -> x[t+1]).
+      eligible: bool[T] eligible times e[t], or None (then computed from
+        proximity of ``source`` and ``target`` at time t).
+      config: static :class:`ProposalConfig`.
+      seed: random_state of the DP-GMM; equal seeds give equal hypotheses.
+
+    Returns:
+      :class:`Hypotheses` with K >= 0; when K = 0 ``reason`` says why (no
+      correlated interactions, too few points, or only small clusters).
+    """
+    tar = _as_traj(target, "target")
+    if eligible is None:
+        if source is None:
+            raise ValueError(
+                "eligible must be given for an abstract source (source=None)"
+            )
+        src = _as_traj(source, "source")
+        if src.shape != tar.shape:
+            raise ValueError(
+                f"source {src.shape} and target {tar.shape} must have the same shape"
+            )
+        eligible = np.asarray(proximity_eligible(src, tar, config.eps_prox))
+    elif source is not None:
+        src = _as_traj(source, "source")
+        if src.shape != tar.shape:
+            raise ValueError(
+                f"source {src.shape} and target {tar.shape} must have the same shape"
+            )
+    disp = correlated_displacements(tar, changepoints, eligible)
+    hyps = cluster_displacements(disp, config, seed)
+    diag = hyps.diag()
+    diag["num_changepoints"] = int(np.asarray(changepoints).sum())
+    diag["num_eligible"] = int(np.asarray(eligible).sum())
+    return hyps.replace(diagnostics=tuple(sorted(diag.items())))
+
+
+# --------------------------------------------------------------- reward object
+@dataclasses.dataclass(frozen=True)
+class RewardProposalConfig:
+    """Static configuration of :func:`propose_reward`.
+
+    Attributes:
+      eps_prox: proximity threshold in pixels between the two objects (Eq. 2).
+      min_count: reward changes a group needs to become a hypothesis (reward
+        events are rare: a random pusher policy sees one in ~10k steps).
+      tol: reward changes closer than ``tol`` are one group; also eps_k.
+      min_precision: the fraction of reward changepoints that happen while the
+        objects are proximate must reach this, else the proximity is not
+        considered correlated with reward and K = 0.
+    """
+
+    eps_prox: float = 12.0
+    min_count: int = 1
+    tol: float = 0.5
+    min_precision: float = 0.5
+
+
+def reward_changepoints(reward: Any, dones: Any | None = None) -> np.ndarray:
+    """Changepoints of the abstract reward object: bool[T].
+
+    The reward object's "position" is the extrinsic reward of each transition;
+    it changes at transition t when reward[t] != reward[t-1], with reward 0
+    before the first transition and after every episode end (``dones[t-1]``),
+    so each nonzero reward event of a sparse-reward task is a changepoint.
+    """
+    r = np.asarray(reward, dtype=np.float64)
+    if r.ndim != 1:
+        raise ValueError(f"reward must have shape [T], got {r.shape}")
+    prev = np.concatenate([[0.0], r[:-1]])
+    if dones is not None:
+        d = _as_mask(dones, "dones", r.shape[0])
+        prev = np.where(np.concatenate([[True], d[:-1]]), 0.0, prev)
+    return r != prev
+
+
+def propose_reward(
+    objects_a: Any,
+    objects_b: Any,
+    reward: Any,
+    config: RewardProposalConfig = RewardProposalConfig(),
+    dones: Any | None = None,
+) -> Hypotheses:
+    """Reward hypothesis (paper Sec. IV.A): proximity of two objects is
+    correlated with changepoints of the extrinsic reward.
+
+    Extrinsic reward is an abstract object whose state is the reward value.
+    Eligible times are ``||a[t] - b[t]|| <= eps_prox`` (Eq. 2, measured before
+    transition t, since with auto-reset envs the state after a terminal
+    transition belongs to the next episode); changepoints are
+    :func:`reward_changepoints`. Correlated interactions give the reward
+    changes dr[t] = reward[t] - reward_prev[t]; groups of equal change (within
+    ``tol``) with at least ``min_count`` members become hypotheses
+    "the source (a) can change reward by p_k via b", D = 1.
+
+    Args:
+      objects_a, objects_b: float[T, 2] positions (row, col) in pixels, e.g.
+        block and target in the pusher.
+      reward: float[T] extrinsic reward of transition t.
+      dones: optional bool[T] episode ends (terminated | truncated).
+
+    Returns:
+      :class:`Hypotheses` with means float[K, 1]; ``diagnostics`` holds the
+      precision (fraction of reward changepoints that are eligible) and the
+      paper's F1 (Eq. 3) of eligible vs. reward changepoints.
+    """
+    a = _as_traj(objects_a, "objects_a")
+    b = _as_traj(objects_b, "objects_b")
+    if a.shape != b.shape:
+        raise ValueError(f"objects_a {a.shape} and objects_b {b.shape} differ in shape")
+    r = np.asarray(reward, dtype=np.float64)
+    if r.shape != (a.shape[0],):
+        raise ValueError(f"reward must have shape ({a.shape[0]},), got {r.shape}")
+    c = reward_changepoints(r, dones)
+    e = np.asarray(proximity_eligible(a, b, config.eps_prox))
+    ci = c & e
+    n_c, n_e, n_ci = int(c.sum()), int(e.sum()), int(ci.sum())
+    precision = n_ci / n_c if n_c else 0.0
+    # Eq. (3) as written in the paper: c.e / (|c|^2 + |e|^2).
+    f1 = n_ci / (n_c + n_e) if n_ci else 0.0
+    diag = {
+        "num_changepoints": n_c,
+        "num_eligible": n_e,
+        "num_points": n_ci,
+        "precision": float(precision),
+        "f1": float(f1),
+    }
+    if n_c == 0:
+        return _empty(1, "the extrinsic reward never changes", diag)
+    if n_ci == 0:
+        return _empty(1, "no reward changepoint while the objects are proximate", diag)
+    if precision < config.min_precision:
+        return _empty(
+            1,
+            f"only {precision:.2f} of reward changepoints are proximate "
+            f"(< min_precision={config.min_precision})",
+            diag,
+        )
+    prev = np.concatenate([[0.0], r[:-1]])
+    if dones is not None:
+        prev = np.where(np.concatenate([[True], np.asarray(dones)[:-1]]), 0.0, prev)
+    dr = (r - prev)[ci]
+    groups = np.round(dr / config.tol).astype(np.int64)
+    ids, counts = np.unique(groups, return_counts=True)
+    keep = counts >= config.min_count
+    diag["num_dropped"] = int((~keep).sum())
+    if not keep.any():
+        return _empty(1, f"no reward change occurs >= min_count={config.min_count} times", diag)
+    ids, counts = ids[keep], counts[keep]
+    means = np.array([[dr[groups == i].mean()] for i in ids])
+    order = np.lexsort((means[:, 0], -counts))
+    return Hypotheses(
+        means=jnp.asarray(means[order], jnp.float32),
+        eps=jnp.full((len(ids),), config.tol, jnp.float32),
+        counts=jnp.asarray(counts[order], jnp.int32),
+        reason="",
+        diagnostics=tuple(sorted(diag.items())),
+    )

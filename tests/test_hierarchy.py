@@ -1,0 +1,407 @@
+"""The option hierarchy (Sec. II.B) and the option-learning MDP (Sec. III.C)."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hypejax.hierarchy import (
+    OptionEnv,
+    OptionEnvConfig,
+    OptionEnvParams,
+    act,
+    from_extractor,
+    hierarchy,
+    learned,
+    init_hstate,
+    locate,
+    option_set,
+    primitive_actions,
+    state_slice,
+)
+from hypejax.networks import NUM_FEATURES, MLPPolicy, OptionSetPolicy
+from hypejax.proposal import make_hypotheses
+
+try:
+    import envs
+    from envs.pusher import Pusher  # noqa: F401
+
+    HAVE_PUSHER = True
+except ImportError:  # pragma: no cover - depends on a parallel task
+    HAVE_PUSHER = False
+
+needs_pusher = pytest.mark.skipif(not HAVE_PUSHER, reason="envs/pusher.py is not available yet")
+
+# Pusher perfect-perception state: gripper obs[0:2], block obs[2:4], target obs[4:6].
+GRIPPER, BLOCK = state_slice(0), state_slice(2)
+GRIPPER_HYPS = make_hypotheses(  # stay, up, down, left, right (3 px per step)
+    [[0, 0], [-3, 0], [3, 0], [0, -3], [0, 3]], 0.9
+)
+BLOCK_HYPS = make_hypotheses([[0, -3], [0, 3]], 0.9)  # 0.9: no integer on the boundary
+
+
+class TablePolicy(nn.Module):
+    """Hand-set: option k always picks ``table[k]`` (logits 0 / 50)."""
+
+    num_options: int
+    table: tuple
+
+    def __call__(self, x):
+        k = jnp.argmax(x[..., : self.num_options], axis=-1)
+        n = max(self.table) + 1
+        choice = jnp.asarray(self.table)[k]
+        return 50.0 * jax.nn.one_hot(choice, n), jnp.zeros(k.shape)
+
+
+class TowardPolicy(nn.Module):
+    """Hand-set, feature driven: option 0 moves the source horizontally towards
+    the target (lower option 4 right / 3 left), option 1 vertically (2 / 1)."""
+
+    num_options: int = 2
+
+    def __call__(self, x):
+        k = jnp.argmax(x[..., :2], axis=-1)
+        rel = x[..., 2 + 4 : 2 + 6]  # feature row 2: target - source
+        horiz = jnp.where(rel[..., 1] > 0, 4, 3)
+        vert = jnp.where(rel[..., 0] > 0, 2, 1)
+        choice = jnp.where(k == 0, horiz, vert)
+        return 50.0 * jax.nn.one_hot(choice, 5), jnp.zeros(k.shape)
+
+
+def _two_level(duration=1, level1_policy=None):
+    l1 = option_set(
+        primitive_actions(), GRIPPER, GRIPPER_HYPS,
+        level1_policy or TablePolicy(5, (0, 1, 2, 3, 4)), {}, num_actions=5, name="gripper",
+    )
+    l2 = option_set(
+        GRIPPER, BLOCK, BLOCK_HYPS, TowardPolicy(), {}, num_actions=5,
+        duration=duration, name="block",
+    )
+    return hierarchy(5, (l1, l2))
+
+
+def _obs(g, b, t=(5.0, 40.0)):
+    return jnp.asarray([*g, *b, *t], jnp.float32)
+
+
+def test_two_level_chain_expected_primitives():
+    h = _two_level()
+    cases = [  # (gripper, block, option) -> primitive
+        ((40, 20), (40, 50), 0, 4),  # block to the right -> right
+        ((40, 60), (40, 50), 0, 3),  # left
+        ((20, 40), (50, 40), 1, 2),  # below -> down
+        ((60, 40), (50, 40), 1, 1),  # above -> up
+    ]
+    step = jax.jit(act, static_argnames="greedy")
+    for g, b, opt, want in cases:
+        obs = _obs(g, b)
+        hs = init_hstate(h, obs)
+        a, hs2 = step(jax.random.key(0), h, hs, obs, jnp.int32(opt), greedy=True)
+        assert int(a) == want
+        assert int(hs2.last_action) == want
+        np.testing.assert_array_equal(hs2.choice, [want, want])  # level 1 maps k -> k
+        np.testing.assert_array_equal(hs2.for_option, [want, opt])
+
+
+@pytest.mark.parametrize("interrupt", [False, True])
+def test_interrupt_on_lower_termination(interrupt):
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    l2 = option_set(GRIPPER, BLOCK, BLOCK_HYPS, TowardPolicy(), {}, 5, duration=100, interrupt=interrupt)
+    h = hierarchy(5, (l1, l2))
+    obs0 = _obs((40, 20), (40, 50))
+    a0, hs = act(jax.random.key(0), h, init_hstate(h, obs0), obs0, jnp.int32(0), greedy=True)
+    assert int(a0) == 4
+    # The gripper moved +3 px right (level-1 option 4 reached beta_4), and the
+    # block is now on its left: only an interrupting level re-chooses.
+    obs1 = _obs((40, 23), (40, 10))
+    a1, _ = act(jax.random.key(1), h, hs, obs1, jnp.int32(0), greedy=True)
+    assert int(a1) == (3 if interrupt else 4)
+    # Without reaching beta_4 (gripper blocked), the choice is held either way.
+    obs1b = _obs((40, 20), (40, 10))
+    a1b, _ = act(jax.random.key(1), h, hs, obs1b, jnp.int32(0), greedy=True)
+    assert int(a1b) == 4
+
+
+def _pick(params, obs):
+    # A stand-in extractor: the (row, col) of the brightest pixel of the frame.
+    frame = obs * params["gain"]
+    i = jnp.argmax(frame)
+    return jnp.stack([i // frame.shape[1], i % frame.shape[1]]).astype(jnp.float32)
+
+
+def test_learned_perception_hook():
+    frame = jnp.zeros((84, 84)).at[30, 51].set(1.0)
+    p = learned(_pick, {"gain": jnp.float32(2.0)})
+    np.testing.assert_array_equal(jax.jit(locate)(p, frame, jnp.int32(0)), [30, 51])
+    from hypejax import extractors
+
+    cfg = extractors.ExtractorConfig()
+    pe = from_extractor(extractors.init_extractor(jax.random.key(0), cfg), cfg)
+    pos = jax.jit(locate)(pe, frame, jnp.int32(0))
+    assert pos.shape == (2,) and bool(jnp.all((pos >= 0) & (pos < 84)))
+
+
+def test_empty_hierarchy_passes_primitive_through():
+    h = hierarchy(5)
+    obs = _obs((1, 1), (2, 2))
+    a, hs = act(jax.random.key(0), h, init_hstate(h, obs), obs, jnp.int32(3))
+    assert int(a) == 3 and int(hs.last_action) == 3
+
+
+def _random_level1():
+    pol = OptionSetPolicy(5, MLPPolicy(5, (8,)))
+    x = jnp.zeros(5 + 2 * NUM_FEATURES)
+    # Near-uniform logits (small output init): samples depend on the key.
+    return pol, jax.jit(pol.init)(jax.random.key(0), x)
+
+
+def _chain_with_random_level1(duration, table_level1=False):
+    if table_level1:  # no network to compile where level 1 does not matter
+        pol, params = TablePolicy(5, (0, 1, 2, 3, 4)), {}
+    else:
+        pol, params = _random_level1()
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, pol, params, 5)
+    l2 = option_set(
+        GRIPPER, BLOCK, BLOCK_HYPS, TowardPolicy(), {}, 5, duration=duration
+    )
+    return hierarchy(5, (l1, l2))
+
+
+def _roll(h, key, obs_seq, options, greedy=False):
+    def body(hs, inp):
+        k, obs, opt = inp
+        a, hs = act(k, h, hs, obs, opt, greedy=greedy)
+        return hs, (a, hs.choice)
+
+    hs0 = init_hstate(h, obs_seq[0])
+    keys = jax.random.split(key, obs_seq.shape[0])
+    return jax.lax.scan(body, hs0, (keys, obs_seq, options))[1]
+
+
+def _obs_seq(rng, n):
+    g = rng.uniform(10, 70, (n, 2))
+    b = rng.uniform(10, 70, (n, 2))
+    return jnp.asarray(np.concatenate([g, b, np.full((n, 2), 5.0)], 1), jnp.float32)
+
+
+def test_duration_holds_choice():
+    rng = np.random.default_rng(0)
+    n, d = 24, 4
+    obs = _obs_seq(rng, n)
+    opts = jnp.zeros(n, jnp.int32)
+    h = _chain_with_random_level1(duration=d, table_level1=True)
+    roll = jax.jit(lambda k, o: _roll(h, k, obs, o))
+    _, choices = roll(jax.random.key(1), opts)
+    c2 = np.asarray(choices[:, 1])
+    # With duration 1 the feature-driven level-2 choice follows the features.
+    h1 = _chain_with_random_level1(duration=1, table_level1=True)
+    _, ch1 = jax.jit(lambda k: _roll(h1, k, obs, opts))(jax.random.key(1))
+    c1 = np.asarray(ch1[:, 1])
+    rel = np.asarray(obs[:, 3] - obs[:, 1])
+    np.testing.assert_array_equal(c1, np.where(rel > 0, 4, 3))
+    # With duration d, level 2 chooses at steps 0, d, 2d, ... and holds.
+    for s in range(0, n, d):
+        np.testing.assert_array_equal(c2[s : s + d], c1[s])
+    assert any(len(set(c1[s : s + d])) > 1 for s in range(0, n, d))  # not vacuous
+    # A change of the top option forces a re-choice despite the duration.
+    opts2 = jnp.asarray(np.r_[np.zeros(2), np.ones(n - 2)], jnp.int32)
+    _, ch2 = roll(jax.random.key(1), opts2)
+    assert int(ch2[2, 1]) in (1, 2)
+
+
+def test_jit_equals_nojit_and_vmap_equals_loop():
+    rng = np.random.default_rng(2)
+    h = _chain_with_random_level1(duration=2)
+    n = 4
+    obs = _obs_seq(rng, n)
+    hs = jax.vmap(lambda o: init_hstate(h, o))(obs)
+    hs = hs.replace(counter=jnp.asarray(rng.integers(-1, 3, (n, 2)), jnp.int32),
+                    choice=jnp.asarray(rng.integers(0, 5, (n, 2)), jnp.int32))
+    keys = jax.random.split(jax.random.key(3), n)
+    opts = jnp.asarray(rng.integers(0, 2, n), jnp.int32)
+    run = jax.jit(jax.vmap(lambda k, s, o, op: act(k, h, s, o, op)))
+    batched = run(keys, hs, obs, opts)
+    for i in range(n):
+        hs_i = jax.tree.map(lambda x: x[i], hs)
+        eager = act(keys[i], h, hs_i, obs[i], opts[i])
+        for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(batched)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[i])
+    # Sampling actually depends on the key (the test above is not vacuous):
+    # the same input under n different keys.
+    same = lambda x: jnp.broadcast_to(x[:1], x.shape)
+    a, _ = run(jax.random.split(jax.random.key(9), n), jax.tree.map(same, hs), same(obs), same(opts))
+    assert len(set(np.asarray(a).tolist())) > 1
+
+
+def test_locate_and_bad_input():
+    obs = _obs((1, 2), (3, 4))
+    np.testing.assert_array_equal(locate(BLOCK, obs, jnp.int32(0)), [3, 4])
+    np.testing.assert_array_equal(locate(primitive_actions(), obs, jnp.int32(2)), [2, 0])
+    with pytest.raises(ValueError, match="flat state"):
+        locate(state_slice(5), obs, jnp.int32(0))
+    pol = TablePolicy(5, (0, 1, 2, 3, 4))
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, pol, {}, 5)
+    with pytest.raises(ValueError, match="level 0 has 4 options"):
+        hierarchy(4, (l1,))
+    with pytest.raises(ValueError, match="at least one hypothesis"):
+        option_set(primitive_actions(), GRIPPER, make_hypotheses(np.zeros((0, 2)), 1.0), pol, {}, 5)
+    h = hierarchy(5, (l1,))
+    with pytest.raises(ValueError, match="scalar"):
+        act(jax.random.key(0), h, init_hstate(h, obs), obs, jnp.zeros(2, jnp.int32))
+    with pytest.raises(TypeError, match="integer"):
+        act(jax.random.key(0), h, init_hstate(h, obs), obs, 1.0)
+
+
+# ------------------------------------------------------------ OptionEnv
+def _gripper_env(config=OptionEnvConfig(switch_every=7)):
+    env, base_params = envs.make("Pusher")
+    params = OptionEnvParams(
+        base=base_params, hierarchy=hierarchy(5), source=primitive_actions(),
+        target=GRIPPER, hypotheses=GRIPPER_HYPS,
+    )
+    return OptionEnv(env, params, config)
+
+
+def _block_env():
+    env, base_params = envs.make("Pusher")
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    params = OptionEnvParams(
+        base=base_params, hierarchy=hierarchy(5, (l1,)), source=GRIPPER,
+        target=BLOCK, hypotheses=BLOCK_HYPS,
+    )
+    return OptionEnv(env, params, OptionEnvConfig(switch_every=5, eps_prox=10.0))
+
+
+def _runner(env, steps):
+    """jit(vmap(scan)) of ``steps`` random-action steps: keys [B] -> traj [B, steps]."""
+    params = env.default_params
+
+    def one(key):
+        k0, k1 = jax.random.split(key)
+        obs, state = env.reset(k0, params)
+
+        def body(carry, k):
+            obs, state = carry
+            ka, ks = jax.random.split(k)
+            action = jax.random.randint(ka, (), 0, env.num_actions)
+            obs2, state2, r, term, trunc, info = env.step(ks, state, action, params)
+            out = dict(obs=obs, action=action, reward=r, term=term, trunc=trunc,
+                       final=info["final_observation"], option=info["option"],
+                       hits=info["hits"], prim=info["primitive_action"],
+                       gripper=env.true_positions(state)["gripper"])
+            return (obs2, state2), out
+
+        return jax.lax.scan(body, (obs, state), jax.random.split(k1, steps))[1]
+
+    return jax.jit(jax.vmap(one))
+
+
+def _run(env, key, num_envs=4, steps=60):
+    return _runner(env, steps)(jax.random.split(key, num_envs))
+
+
+@needs_pusher
+def test_option_env_gripper_level_rewards_match_eq6():
+    env = _gripper_env()
+    k_dim = env.num_options
+    out = jax.tree.map(np.asarray, _run(env, jax.random.key(0)))
+    obs, final = out["obs"], out["final"]
+    assert obs.shape == (4, 60, k_dim + 2 * NUM_FEATURES) and obs.dtype == np.float32
+    # Observation = [one_hot(k), psi]; the target feature is the true gripper.
+    np.testing.assert_array_equal(obs[..., :k_dim].argmax(-1), out["option"])
+    np.testing.assert_allclose(obs[..., k_dim + 2 : k_dim + 4] * 84.0, out["gripper"], atol=1e-4)
+    # The actions of a level-1 option set are primitives.
+    np.testing.assert_array_equal(out["prim"], out["action"])
+    # Eq. (6) recomputed from the observations: C (direction change) * B_k.
+    tar = obs[..., k_dim + 2 : k_dim + 4] * 84.0
+    prev = tar - obs[..., k_dim + 8 : k_dim + 10] * 4.0
+    nxt = final[..., k_dim + 2 : k_dim + 4] * 84.0
+    means, eps = np.asarray(GRIPPER_HYPS.means), np.asarray(GRIPPER_HYPS.eps)
+    c = np.linalg.norm((nxt - tar) - (tar - prev), axis=-1) > 0.5
+    b = np.linalg.norm((nxt - tar)[..., None, :] - means, axis=-1) <= eps
+    np.testing.assert_array_equal(out["hits"], b)
+    want = c & np.take_along_axis(b, out["option"][..., None], -1)[..., 0]
+    np.testing.assert_array_equal(out["reward"], want.astype(np.float32))
+    assert 0 < out["reward"].sum() < out["reward"].size
+    # k is redrawn every switch_every=7 steps, never in between.
+    ch = np.diff(out["option"], axis=1) != 0
+    no_reset = np.cumsum(out["term"] | out["trunc"], axis=1)[:, :-1] == 0
+    steps = np.arange(1, 60)
+    assert not (ch & no_reset)[:, steps % 7 != 0].any()
+    assert ch[:, steps % 7 == 0].any()
+
+
+@needs_pusher
+def test_option_env_block_level_runs_hierarchy_and_is_deterministic():
+    env = _block_env()
+    run = _runner(env, 40)
+    keys = jax.random.split(jax.random.key(5), 3)
+    out, out2 = run(keys), run(keys)
+    for x, y in zip(jax.tree.leaves(out), jax.tree.leaves(out2)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    out = jax.tree.map(np.asarray, out)
+    assert out["obs"].shape == (3, 40, 2 + 2 * NUM_FEATURES)
+    assert np.all(np.isfinite(out["obs"]))
+    # Level 1 is the identity table: action (gripper option) k -> primitive k.
+    np.testing.assert_array_equal(out["prim"], out["action"])
+    assert set(np.unique(out["reward"])) <= {0.0, 1.0}
+    assert not (out["term"] & out["trunc"]).any()
+    assert env.observation_space(env.default_params).shape == (2 + 2 * NUM_FEATURES,)
+    assert env.num_actions == 5
+
+
+@needs_pusher
+def test_option_env_bad_params():
+    env = _gripper_env()
+    other, base_params = envs.make("Pusher")
+    with pytest.raises(TypeError):
+        env.reset(jax.random.key(0), base_params)
+    wrong = env.default_params.replace(hypotheses=BLOCK_HYPS)
+    with pytest.raises(ValueError, match="options"):
+        env.reset(jax.random.key(0), wrong)
+    with pytest.raises(ValueError, match="primitives"):
+        OptionEnv(other, env.default_params.replace(hierarchy=hierarchy(4)))
+
+
+@pytest.mark.slow
+@needs_pusher
+def test_ppo_learns_gripper_options_on_option_env():
+    """The OptionEnv is a PPO-trainable MDP: with the termination reward B_k
+    (E = C = 1) option k should learn to pick primitive k (return ~1/step),
+    far above a random policy (~0.2/step: 1 of 5 motions)."""
+    from hypejax.networks import MeanEmbeddingPolicy
+    from hypejax.ppo import PPOConfig, make_train
+
+    cfg = OptionEnvConfig(switch_every=20, use_changepoint=False)
+    env = _gripper_env(cfg)
+    net = OptionSetPolicy(5, MeanEmbeddingPolicy(5, embed_dim=64))
+    ppo = PPOConfig(num_envs=8, num_steps=64, total_timesteps=40_960, lr=1e-3,
+                    num_minibatches=4, update_epochs=4)
+    out = jax.jit(make_train(ppo, env, env.default_params, net))(jax.random.key(0))
+    params = out.params
+
+    # Fraction of steps whose transition hits beta_k of the active option k,
+    # for the greedy learned policy, the oracle (option k -> primitive k; it
+    # still loses steps pinned at walls) and uniform random actions.
+    def rate(policy, key):
+        def one(key):
+            obs, state = env.reset(key, env.default_params)
+
+            def body(carry, key):
+                obs, state = carry
+                ka, ks = jax.random.split(key)
+                obs, state, r, *_ = env.step(ks, state, policy(ka, obs))
+                return (obs, state), r
+
+            return jax.lax.scan(body, (obs, state), jax.random.split(key, 200))[1].mean()
+
+        return float(jax.jit(jax.vmap(one))(jax.random.split(key, 16)).mean())
+
+    learned = lambda k, obs: jnp.argmax(net.apply(out.params, obs)[0]).astype(jnp.int32)
+    oracle = lambda k, obs: jnp.argmax(obs[:5]).astype(jnp.int32)
+    rand = lambda k, obs: jax.random.randint(k, (), 0, 5)
+    r_learned, r_oracle, r_random = (rate(p, jax.random.key(1)) for p in (learned, oracle, rand))
+    print(f"hit rate learned {r_learned:.3f} oracle {r_oracle:.3f} random {r_random:.3f}")
+    assert bool(out.finite)
+    assert r_learned > 0.9 * r_oracle and r_learned > r_random + 0.3

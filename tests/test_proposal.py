@@ -1,0 +1,230 @@
+"""Hypothesis proposal (Sec. III.B, Eq. 5) and the reward hypothesis (Sec. IV.A)."""
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hypejax.proposal import (
+    Hypotheses,
+    ProposalConfig,
+    RewardProposalConfig,
+    cluster_displacements,
+    correlated_displacements,
+    propose,
+    propose_reward,
+    reward_changepoints,
+)
+
+TRUE_MOTIONS = np.array([[0.0, 2.4], [0.0, -2.4], [2.4, 0.0], [-2.4, 0.0], [0.0, 0.0]])
+
+
+def _trajectory(rng, motions, counts, noise=0.15, n_free=400):
+    """A target trajectory whose correlated interactions (c & e) produce the
+    given displacement clusters; between them it drifts with c = e = False
+    (and with distractor steps where only c or only e holds)."""
+    disp, flags = [], []
+    for m, n in zip(motions, counts):
+        for _ in range(n):
+            disp.append(m + rng.normal(0, noise, 2))
+            flags.append((True, True))
+    for _ in range(n_free):
+        disp.append(rng.normal(0, 3.0, 2) + np.array([5.0, -7.0]))
+        flags.append(tuple(rng.permutation([True, False])))
+    order = rng.permutation(len(disp))
+    disp = np.asarray(disp)[order]
+    flags = np.asarray(flags)[order]
+    target = np.concatenate([[[40.0, 40.0]], 40.0 + np.cumsum(disp, axis=0)])
+    c = np.concatenate([flags[:, 0], [False]])
+    e = np.concatenate([flags[:, 1], [True]])  # last index has no transition
+    return target, c, e
+
+
+def test_recovers_known_clusters():
+    rng = np.random.default_rng(0)
+    target, c, e = _trajectory(rng, TRUE_MOTIONS, [60] * 5)
+    hyps = propose(None, target, c, e, ProposalConfig(min_count=15), seed=0)
+    assert hyps.num == 5, hyps.diag()
+    assert hyps.reason == ""
+    means = np.asarray(hyps.means)
+    for m in TRUE_MOTIONS:
+        assert np.min(np.linalg.norm(means - m, axis=1)) < 0.5
+    assert np.all(np.asarray(hyps.counts) >= 15)
+    assert int(np.asarray(hyps.counts).sum()) <= 300
+    eps = np.asarray(hyps.eps)
+    # eps covers the cluster spread, and termination sets are disjoint.
+    assert np.all(eps >= 0.5) and np.all(eps <= 1.2 + 1e-6)
+    d = np.linalg.norm(means[:, None] - means[None], axis=-1) + np.eye(5) * 1e9
+    assert np.all(eps[:, None] + eps[None] <= d + 1e-5)
+
+
+def test_small_clusters_dropped():
+    rng = np.random.default_rng(1)
+    motions = np.array([[0.0, 2.0], [0.0, -2.0], [6.0, 6.0]])
+    target, c, e = _trajectory(rng, motions, [50, 50, 5], noise=0.1)
+    hyps = propose(None, target, c, e, ProposalConfig(min_count=15), seed=3)
+    means = np.asarray(hyps.means)
+    assert hyps.num == 2
+    assert np.min(np.linalg.norm(means - [6.0, 6.0], axis=1)) > 3.0
+    assert hyps.diag()["points_dropped"] >= 5
+
+
+def test_deterministic_per_seed():
+    rng = np.random.default_rng(2)
+    target, c, e = _trajectory(rng, TRUE_MOTIONS[:3], [30, 25, 20], noise=0.6)
+    a = propose(None, target, c, e, ProposalConfig(), seed=7)
+    b = propose(None, target, c, e, ProposalConfig(), seed=7)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert a.diagnostics == b.diagnostics
+
+
+def test_empty_and_too_few():
+    target = np.cumsum(np.ones((50, 2)), axis=0)
+    c = np.zeros(50, bool)
+    e = np.ones(50, bool)
+    h = propose(None, target, c, e, ProposalConfig(), seed=0)
+    assert h.num == 0 and h.means.shape == (0, 2) and h.eps.shape == (0,)
+    assert "no correlated interactions" in h.reason
+    c[:5] = True
+    h = propose(None, target, c, e, ProposalConfig(min_count=15), seed=0)
+    assert h.num == 0 and "fewer than min_count" in h.reason
+
+
+def test_eligibility_from_proximity():
+    # A source sitting on the target only during the first 40 transitions.
+    rng = np.random.default_rng(4)
+    t = 120
+    disp = np.where(np.arange(t - 1)[:, None] < 40, [[0.0, 3.0]], [[1.0, 1.0]])
+    disp = disp + rng.normal(0, 0.05, disp.shape)
+    target = np.concatenate([[[10.0, 10.0]], 10 + np.cumsum(disp, 0)])
+    source = target + np.where(np.arange(t)[:, None] < 40, 1.0, 50.0)
+    c = np.ones(t, bool)
+    h = propose(source, target, c, None, ProposalConfig(min_count=10, eps_prox=5.0), seed=0)
+    assert h.num == 1
+    np.testing.assert_allclose(np.asarray(h.means[0]), [0.0, 3.0], atol=0.1)
+    assert int(h.counts[0]) == 40
+
+
+def test_last_index_ignored_and_displacement_convention():
+    target = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 2.0]])
+    c = np.array([True, True, True])
+    e = np.array([False, True, True])
+    np.testing.assert_array_equal(correlated_displacements(target, c, e), [[0.0, 2.0]])
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 4))
+def test_invariants(seed, k):
+    """Any data: K hypotheses with counts >= min_count, eps >= floor, sorted."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0, 1, (40, 2)) + rng.integers(-3, 4, (40, 2)) * k
+    cfg = ProposalConfig(min_count=8, max_iter=100)
+    h = cluster_displacements(x, cfg, seed)
+    counts = np.asarray(h.counts)
+    assert h.means.shape == (h.num, 2) and h.eps.shape == (h.num,)
+    assert np.all(counts >= 8) and counts.sum() <= 40
+    assert np.all(np.diff(counts) <= 0)
+    assert np.all(np.asarray(h.eps) > 0)
+    assert (h.num == 0) == bool(h.reason)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="shape"):
+        propose(None, np.zeros((10, 3)), np.zeros(10, bool), np.zeros(10, bool))
+    with pytest.raises(TypeError, match="boolean"):
+        propose(None, np.zeros((10, 2)), np.zeros(10), np.zeros(10, bool))
+    with pytest.raises(ValueError, match="abstract source"):
+        propose(None, np.zeros((10, 2)), np.zeros(10, bool), None)
+    with pytest.raises(ValueError, match="min_count"):
+        ProposalConfig(min_count=0)
+
+
+def test_hypotheses_is_a_jittable_pytree():
+    rng = np.random.default_rng(0)
+    target, c, e = _trajectory(rng, TRUE_MOTIONS[:2], [30, 30])
+    h = propose(None, target, c, e, ProposalConfig(), seed=0)
+    out = jax.jit(lambda h: h.means.sum() + h.eps.sum())(h)
+    assert np.isfinite(float(out))
+    assert isinstance(jax.tree.map(lambda x: x, h), Hypotheses)
+
+
+# ------------------------------------------------------------------- reward
+def _pusher_like(rng, t=3000, n_events=6):
+    """Block/target positions; reward 1 at transitions where the block ends on
+    the target (episode ends there), plus proximity without reward."""
+    block = rng.uniform(10, 70, (t, 2))
+    target = rng.uniform(10, 70, (t, 2))
+    reward = np.zeros(t)
+    dones = np.zeros(t, bool)
+    ev = rng.choice(np.arange(10, t - 10), n_events, replace=False)
+    for i in ev:
+        block[i] = target[i] + rng.uniform(-4, 4, 2)
+        reward[i] = 1.0
+        dones[i] = True
+    near = rng.choice(np.arange(t), 30, replace=False)
+    block[near] = target[near] + 3.0
+    return block, target, reward, dones
+
+
+def test_reward_hypothesis_found():
+    block, target, reward, dones = _pusher_like(np.random.default_rng(0))
+    h = propose_reward(block, target, reward, RewardProposalConfig(eps_prox=8.0), dones=dones)
+    assert h.num == 1 and h.means.shape == (1, 1)
+    np.testing.assert_allclose(np.asarray(h.means), [[1.0]])
+    assert int(h.counts[0]) == 6
+    assert h.diag()["precision"] == 1.0
+
+
+def test_reward_hypothesis_rejected_when_uncorrelated():
+    rng = np.random.default_rng(1)
+    block, target, reward, dones = _pusher_like(rng)
+    # Reward events at random times, unrelated to proximity.
+    block = rng.uniform(10, 70, block.shape)
+    h = propose_reward(block, target, reward, RewardProposalConfig(eps_prox=4.0), dones=dones)
+    assert h.num == 0 and h.reason
+    h = propose_reward(block, target, np.zeros_like(reward), RewardProposalConfig())
+    assert h.num == 0 and "never changes" in h.reason
+
+
+def test_reward_changepoints_convention():
+    r = np.array([0, 1, 1, 0, 1, 0.0])
+    np.testing.assert_array_equal(reward_changepoints(r), [0, 1, 0, 1, 1, 1])
+    d = np.array([0, 1, 0, 0, 1, 0], bool)
+    # After an episode end the reward restarts from 0.
+    np.testing.assert_array_equal(reward_changepoints(r, d), [0, 1, 1, 1, 1, 0])
+
+
+def test_pusher_random_data_gives_the_five_gripper_motions():
+    """End to end on the Pusher (perfect perception): random actions held 3
+    steps, changepoints by the direction-change rule, eligibility = the action
+    changed (abstract source) -> stay / up / down / left / right, 3 px/step."""
+    envs = pytest.importorskip("envs")
+    pytest.importorskip("envs.pusher", reason="envs/pusher.py is not available yet")
+    from hypejax.changepoints import direction_changes
+    from hypejax.interactions import action_eligible
+    import jax.numpy as jnp
+
+    env, params = envs.make("Pusher")
+    t = 1500
+    key = jax.random.key(0)
+    acts = jnp.repeat(jax.random.randint(key, (t // 3,), 0, 5), 3)
+    obs, state = env.reset(jax.random.key(1), params)
+
+    def body(carry, x):
+        obs, state = carry
+        a, k = x
+        obs2, state2, *_ = env.step(k, state, a, params)
+        return (obs2, state2), obs
+
+    _, o = jax.jit(lambda: jax.lax.scan(body, (obs, state), (acts, jax.random.split(key, t))))()
+    gripper = np.asarray(o[:, 0:2])
+    c = np.asarray(direction_changes(jnp.asarray(gripper), 0.5))
+    e = np.asarray(action_eligible(acts))
+    h = propose(None, gripper, c, e, ProposalConfig(min_count=15), seed=0)
+    want = np.array([[0, 0], [-3, 0], [3, 0], [0, -3], [0, 3]], float)
+    assert h.num == 5, (h.reason, h.diag())
+    means = np.asarray(h.means)
+    for m in want:
+        assert np.min(np.linalg.norm(means - m, axis=1)) < 0.5
