@@ -158,14 +158,13 @@ class Environment(Generic[S, P]):
         return state
 
     # ------------------------------------------------------------------- API
-    @partial(jax.jit, static_argnums=(0,))
+    # The public methods check types on the host (so a foreign params object
+    # gets an EnvError, not a jit error about unhashable arguments), then call
+    # the jitted implementations.
     def reset(self, key: jax.Array, params: P | None = None) -> tuple[jax.Array, S]:
         """Start an episode. Returns ``(obs, state)``."""
-        params = self._check_params(params)
-        state = self.reset_env(key, params)
-        return self.observe(state, params), state
+        return self._reset(key, self._check_params(params))
 
-    @partial(jax.jit, static_argnums=(0,))
     def step(
         self, key: jax.Array, state: S, action: jax.Array, params: P | None = None
     ) -> tuple[jax.Array, S, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
@@ -177,7 +176,17 @@ class Environment(Generic[S, P]):
         """
         params = self._check_params(params)
         state = self._check_state(state)
-        action = _check_action(action, self.name)
+        _check_action(action, self.name)
+        return self._step(key, state, action, params)
+
+    @partial(jax.jit, static_argnums=(0,))
+    def _reset(self, key: jax.Array, params: P) -> tuple[jax.Array, S]:
+        state = self.reset_env(key, params)
+        return self.observe(state, params), state
+
+    @partial(jax.jit, static_argnums=(0,))
+    def _step(self, key: jax.Array, state: S, action: jax.Array, params: P):
+        action = jnp.asarray(action, jnp.int32)
         key_step, key_reset = jax.random.split(key)
         state_st, reward, terminated, truncated, info = self.step_env(
             key_step, state, action, params
