@@ -1,0 +1,698 @@
+"""Object discovery from pixels: the vision loss (Eqs. 1-3) searched by CMA-ES (Sec. III.A).
+
+A candidate extractor phi_tar (a tiny CNN, :mod:`hypejax.extractors`) maps every
+frame to a (row, col). Its trajectory is scored against a *source* o_i:
+
+    L = -F1(c, e) + lambda * mean_t ||phi(t+1) - phi(t)||          # Eq. (1)
+        + w_jump * mean_t relu(||phi(t+1) - phi(t)|| - jump_max) / 84
+        + w_static * relu(1 - moving_fraction / min_moving)
+
+* ``c``: changepoints of the candidate trajectory (``direction_changes``, the
+  detector the original used inside its loss, or the exact CHAMP DP).
+* ``e``: eligible times. An abstract source (primitive actions, int[T]) gives
+  ``action_eligible`` (the action changed); an object source (its learned
+  trajectory f32[T, 2]) gives proximity, Eq. (2), ``||phi_tar - phi_i|| <=
+  eps_prox``.
+* F1 is the usual one (``interactions.f1_score``), twice the paper's printed
+  Eq. (3); thresholds quoted against the paper double.
+* Eq. (1) sums the step lengths; we average them so that lambda does not
+  depend on how many frames a generation looks at.
+* The jump hinge (0.3 of the frame, ~25 px) and the stationary-output penalty
+  are the original's extras; each has a weight in :class:`DiscoveryConfig`
+  (0 switches it off).
+
+Search (why it is fast enough on two CPU cores):
+
+* The default candidate network is the original's two-conv CNN with three
+  structural choices (``ExtractorConfig``, see :mod:`hypejax.extractors`): a
+  1x1 first conv (three ReLU intensity features), a *separable* head (a signed
+  mix of the features -- an evidence map that can prefer one intensity over a
+  brighter one -- pooled by a non-negative, mirror-symmetric 3x3 kernel), on
+  2x2 max-pooled frames, read out by the argmax refined by a local centroid.
+  That is 14 search dimensions instead of 106, ~1/10 of the multiply-adds, and
+  the heatmap peaks at an object's *centre*: with a free or signed spatial
+  kernel CMA-ES happily found extractors that track the paddle 5 px off (the
+  loss is blind to a constant offset), and 5x5 kernels were pulled off the
+  ball by a nearby wall. ``ExtractorConfig()`` is the original network.
+* A generation does not look at all frames: it scores every candidate on the
+  same ``num_windows`` random contiguous windows of ``window`` frames (no
+  window spans an episode reset). For an object source the windows are drawn
+  in proportion to pixel *activity near the source* (frame differences within
+  ``activity_radius`` of the source's learned position, after masking), which
+  is where its interactions can happen; this uses only pixels and learned
+  trajectories, never ground truth.
+* The whole population is scored in one compiled call (``lax.map`` over
+  candidates, frames in chunks), NaN fitness is replaced by a large finite
+  value, and the search stops early when the best loss has not improved for
+  ``patience`` generations or the best F1 reached ``target_f1``; restarts from
+  a fresh random mean are optional.
+* The final extractor is chosen among the best-ever candidate and the final
+  CMA-ES mean by the loss on *all* frames; the reported F1 is on all frames.
+
+Stop test, Eq. (4): ``found = f1 > eps_f1``; with F1 <= eps_f1 the source has no
+(further) object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax import lax
+from jax.flatten_util import ravel_pytree
+
+from hypejax import changepoints as cp
+from hypejax import extractors as ex
+from hypejax import interactions as ia
+
+__all__ = [
+    "DiscoveryConfig",
+    "DiscoveryResult",
+    "PADDLE_SEARCH",
+    "BALL_SEARCH",
+    "vision_loss",
+    "source_eligibility",
+    "discover",
+    "evaluate",
+    "BAD_FITNESS",
+]
+
+# Fitness given to a candidate whose loss is not finite (a diverging network):
+# worse than any real loss (which lies in about [-1, 2]) but finite, so the
+# CMA-ES update stays finite.
+BAD_FITNESS = 1e3
+
+CHANGEPOINT_METHODS = ("direction", "champ")
+ALGORITHMS = ("cma_es", "sep_cma_es")
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscoveryConfig:
+    """Static configuration of one object discovery (hashable).
+
+    Loss (Eq. 1 and the original's extras):
+        changepoints: ``"direction"`` (velocity change > ``direction_threshold``
+            px/frame, the original's in-loss detector) or ``"champ"`` (exact
+            CHAMP DP with ``champ``).
+        eps_prox: Eq. (2) distance threshold in pixels, object sources only.
+        f1_tolerance: steps of slack when matching c and e (0 = exact).
+        lam: lambda of Eq. (1), per pixel of mean step length.
+        jump_max: steps longer than this (pixels) pay the hinge.
+        jump_weight: weight of the jump hinge (0 = off).
+        static_weight: weight of the stationary-output penalty (0 = off).
+        min_moving: fraction of steps that must move (> 0.5 px) before the
+            stationary penalty vanishes.
+        eps_f1: Eq. (4): an object is found when F1 > eps_f1.
+
+    Search:
+        extractor: the candidate network's static config.
+        algorithm: ``"cma_es"`` (full covariance) or ``"sep_cma_es"``
+            (diagonal, for larger networks).
+        population, generations, std_init: CMA-ES size, generation limit and
+            initial step size (in weight units).
+        restarts: extra runs from fresh random means while the best F1 on
+            all frames is still <= eps_f1 (or < target_f1); 0 = none.
+        patience: stop a run after this many generations without improving
+            the best loss by ``min_improvement``.
+        target_f1: stop a run as soon as a candidate's window F1 reaches it
+            (None = never).
+        window, num_windows: each generation scores candidates on
+            ``num_windows`` contiguous windows of ``window`` frames.
+        activity_radius: object sources: windows are drawn in proportion to
+            frame-difference activity within this many pixels of the source
+            (None = uniform).
+        chunk: most frames per CNN call (memory bound); a generation's
+            ``window * num_windows`` frames ideally fit in one.
+    """
+
+    extractor: ex.ExtractorConfig = ex.ExtractorConfig(k1=1, k2=3, pool=2, symmetric=True, head="separable", readout="centroid")
+    changepoints: str = "direction"
+    direction_threshold: float = 0.5
+    champ: cp.ChampConfig = cp.PADDLE
+    eps_prox: float = 8.0
+    f1_tolerance: int = 0
+    lam: float = 0.01
+    jump_max: float = 0.3 * 84
+    jump_weight: float = 1.0
+    static_weight: float = 1.0
+    min_moving: float = 0.05
+    eps_f1: float = 0.3
+    algorithm: str = "cma_es"
+    population: int = 24
+    generations: int = 40
+    std_init: float = 0.5
+    restarts: int = 2
+    patience: int = 15
+    min_improvement: float = 1e-3
+    target_f1: float | None = None
+    window: int = 48
+    num_windows: int = 8
+    activity_radius: float | None = 12.0
+    chunk: int = 1024
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.extractor, ex.ExtractorConfig):
+            raise TypeError(f"DiscoveryConfig.extractor must be an ExtractorConfig, got {type(self.extractor).__name__}")
+        if not isinstance(self.champ, cp.ChampConfig):
+            raise TypeError(f"DiscoveryConfig.champ must be a ChampConfig, got {type(self.champ).__name__}")
+        if self.changepoints not in CHANGEPOINT_METHODS:
+            raise ValueError(f"DiscoveryConfig.changepoints must be one of {CHANGEPOINT_METHODS}, got {self.changepoints!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"DiscoveryConfig.algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        for name, lo in (("population", 2), ("generations", 1), ("window", 3), ("num_windows", 1), ("chunk", 1), ("patience", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"DiscoveryConfig.{name} must be an int >= {lo}, got {v!r}")
+        if not isinstance(self.restarts, (int, np.integer)) or self.restarts < 0:
+            raise ValueError(f"DiscoveryConfig.restarts must be an int >= 0, got {self.restarts!r}")
+        if not isinstance(self.f1_tolerance, int) or self.f1_tolerance < 0:
+            raise ValueError(f"DiscoveryConfig.f1_tolerance must be an int >= 0, got {self.f1_tolerance!r}")
+        for name in ("eps_prox", "lam", "jump_max", "jump_weight", "static_weight", "direction_threshold", "min_improvement"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"DiscoveryConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (0 < self.min_moving <= 1):
+            raise ValueError(f"DiscoveryConfig.min_moving must be in (0, 1], got {self.min_moving}")
+        if not (0 <= self.eps_f1 < 1):
+            raise ValueError(f"DiscoveryConfig.eps_f1 must be in [0, 1), got {self.eps_f1}")
+        if not (self.std_init > 0):
+            raise ValueError(f"DiscoveryConfig.std_init must be > 0, got {self.std_init}")
+        if self.activity_radius is not None and not (self.activity_radius > 0):
+            raise ValueError(f"DiscoveryConfig.activity_radius must be > 0 or None, got {self.activity_radius}")
+
+
+# Presets. Breakout's paddle from the primitive actions, and its ball from the
+# learned paddle (ball bounces are rare: a slack of 2 steps, a proximity wider
+# than the paddle's half-width + ball size, and a lower eps_F1: the true ball
+# scores F1 ~0.3-0.5 against the paddle, the masked scene ~0.2 against the
+# actions).
+#
+# Measured on this project's 2-core CPU, shared with other jobs (load 2.5-8):
+# the paddle from 2000 random frames in 11-26 s wall, compile included (7-9 s
+# warm), 31-57 generations x 384 frames, F1 ~0.71, 100% of frames within 2 px;
+# the ball from the learned paddle on 4000 random frames in 14-53 s,
+# 16-60 generations x 768 frames, >= 99% of visible frames within 2 px.
+PADDLE_SEARCH = DiscoveryConfig()
+BALL_SEARCH = DiscoveryConfig(
+    # The ball never rests: a candidate that sits still most of the time and
+    # jumps next to the paddle now and then can reach a high F1 on few events
+    # (F1 on small counts); the stationary penalty removes it.
+    min_moving=0.5,
+    eps_prox=10.0,
+    f1_tolerance=2,
+    eps_f1=0.15,
+    generations=60,
+    window=64,
+    num_windows=12,
+)
+
+
+@struct.dataclass
+class DiscoveryResult:
+    """Outcome of :func:`discover`.
+
+    Attributes:
+        params: the chosen extractor's parameters (flax variables dict).
+        flat: f32[D] the same, flattened.
+        f1: f32 F1 of the chosen extractor on all frames.
+        loss: f32 its loss (Eq. 1 + extras) on all frames.
+        found: bool, Eq. (4): ``f1 > eps_f1``.
+        trajectory: f32[T, 2] (row, col) px, the extractor on all frames.
+        best_loss, best_f1, mean_loss: f32[G] per generation (all restarts
+            concatenated): the generation's best loss, the F1 of that
+            candidate, the population's mean loss (on that generation's
+            windows; non-finite losses count as BAD_FITNESS).
+        frames_per_generation: int, frames each candidate saw per generation.
+        wall_time: float seconds, compile included.
+        extractor: the extractor's static config.
+    """
+
+    params: Any
+    flat: jax.Array
+    f1: jax.Array
+    loss: jax.Array
+    found: jax.Array
+    trajectory: jax.Array
+    best_loss: jax.Array
+    best_f1: jax.Array
+    mean_loss: jax.Array
+    frames_per_generation: int = struct.field(pytree_node=False, default=0)
+    wall_time: float = struct.field(pytree_node=False, default=0.0)
+    extractor: ex.ExtractorConfig = struct.field(pytree_node=False, default=ex.ExtractorConfig())
+
+
+# -------------------------------------------------------------------- loss
+def _changepoints(traj: jax.Array, config: DiscoveryConfig, valid: jax.Array | None = None) -> jax.Array:
+    if config.changepoints == "direction":
+        c = cp.direction_changes(traj, config.direction_threshold)
+        return c if valid is None else c & _detectable(valid)
+    return cp.champ(traj, config.champ, valid)
+
+
+def _detectable(valid: jax.Array) -> jax.Array:
+    """bool[L]: times t where a change of motion can be seen (frames t-1, t, t+1
+    valid and 0 < t < L-1)."""
+    vp = jnp.concatenate([jnp.zeros((1,), bool), valid[:-1]])
+    vn = jnp.concatenate([valid[1:], jnp.zeros((1,), bool)])
+    return valid & vp & vn
+
+
+def vision_loss(
+    traj: jax.Array,
+    e: jax.Array,
+    config: DiscoveryConfig = DiscoveryConfig(),
+    valid: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """The discovery loss of one trajectory or a batch of windows.
+
+    Args:
+        traj: f32[..., L, 2] candidate positions (row, col) px; leading axes
+            are independent windows (changepoints are found per window).
+        e: bool[..., L] eligible times.
+        config: static config (loss weights, changepoint method).
+        valid: optional bool[..., L]; False marks frames to ignore (e.g. the
+            first frame after a reset): no step and no changepoint uses them.
+
+    Returns:
+        ``(loss, f1)``, f32 scalars. F1 is pooled over all windows (one F1 of
+        the concatenated c and e) and counts only times where a changepoint is
+        detectable (0 < t < L-1, frames t-1..t+1 valid), so an eligible time
+        at a window edge is not an unavoidable miss. NaN positions give a NaN
+        loss.
+    """
+    traj = jnp.asarray(traj, jnp.float32)
+    e = jnp.asarray(e)
+    if traj.ndim < 2 or traj.shape[-1] != 2:
+        raise ValueError(f"traj must have shape [..., L, 2], got {traj.shape}")
+    L = traj.shape[-2]
+    if L < 3:
+        raise ValueError(f"a trajectory needs at least 3 frames (2 transitions) for changepoints, got {L}")
+    if e.shape != traj.shape[:-1]:
+        raise ValueError(f"e must have shape {traj.shape[:-1]}, got {e.shape}")
+    t2 = traj.reshape((-1, L, 2))
+    e2 = e.reshape((-1, L))
+    v2 = jnp.ones(e2.shape, bool) if valid is None else jnp.broadcast_to(jnp.asarray(valid, bool), e.shape).reshape((-1, L))
+    c2 = jax.vmap(lambda x, v: _changepoints(x, config, v))(t2, v2)
+    det = jax.vmap(_detectable)(v2)
+    f1 = ia.f1_score(c2.reshape(-1), e2.reshape(-1), config.f1_tolerance, det.reshape(-1))
+    step = jnp.sqrt(jnp.sum((t2[:, 1:] - t2[:, :-1]) ** 2, axis=-1) + 1e-12)  # [B, L-1]
+    sm = (v2[:, 1:] & v2[:, :-1]).astype(jnp.float32)
+    n = jnp.maximum(sm.sum(), 1.0)
+    mean_step = jnp.sum(step * sm) / n  # Eq. (1), averaged over steps
+    loss = -f1 + config.lam * mean_step
+    if config.jump_weight > 0:
+        hinge = jnp.maximum(step - config.jump_max, 0.0) / 84.0
+        loss = loss + config.jump_weight * jnp.sum(hinge * sm) / n
+    if config.static_weight > 0:
+        moving = jnp.sum((step > 0.5) * sm) / n
+        loss = loss + config.static_weight * jnp.maximum(1.0 - moving / config.min_moving, 0.0)
+    return loss, f1
+
+
+def source_eligibility(source: jax.Array, traj: jax.Array | None, config: DiscoveryConfig) -> jax.Array:
+    """Eligible times of a source: abstract (int[T] actions) or an object (f32[T, 2]).
+
+    ``traj`` (the candidate's f32[T, 2]) is needed for an object source only.
+    """
+    if _is_abstract(source):
+        return ia.action_eligible(source)
+    if traj is None:
+        raise ValueError("an object source needs the candidate trajectory for proximity (Eq. 2)")
+    return ia.proximity_eligible(source, traj, config.eps_prox)
+
+
+def _is_abstract(source: jax.Array) -> bool:
+    return source.ndim == 1
+
+
+def _check_source(source: Any, T: int) -> jax.Array:
+    source = jnp.asarray(source)
+    if source.ndim == 1:
+        if not (jnp.issubdtype(source.dtype, jnp.integer) or source.dtype == jnp.bool_):
+            raise TypeError(f"an abstract source (primitive actions) must be an int array [T], got dtype {source.dtype}")
+    elif source.ndim == 2 and source.shape[1] == 2:
+        if not jnp.issubdtype(source.dtype, jnp.floating):
+            source = source.astype(jnp.float32)
+        if not bool(jnp.all(jnp.isfinite(source))):
+            raise ValueError("the source object's trajectory has non-finite positions")
+    else:
+        raise ValueError(
+            f"source must be int[T] (primitive actions) or f32[T, 2] (a learned object's trajectory), got shape {source.shape}"
+        )
+    if source.shape[0] != T:
+        raise ValueError(f"source has {source.shape[0]} steps but there are {T} frames")
+    return source
+
+
+# ------------------------------------------------------------------ search
+def _window_starts_pool(done: np.ndarray, T: int, L: int) -> np.ndarray:
+    """Start indices s with frames s..s+L-1 inside one episode."""
+    if T < L:
+        return np.zeros((0,), np.int64)
+    # A reset after action t (done[t]) separates frame t from t+1; a window may
+    # not contain such a transition, i.e. done[s .. s+L-2] must all be False.
+    cut = np.concatenate([[0], np.cumsum(done[:-1].astype(np.int64))])  # cuts before frame i
+    starts = np.arange(T - L + 1)
+    ok = cut[starts + L - 1] - cut[starts] == 0
+    return starts[ok]
+
+
+def _activity(x: jax.Array, source: jax.Array, radius: float, pool: int) -> jax.Array:
+    """f32[T]: summed |x[t+1] - x[t]| within ``radius`` px of the source at frame t."""
+    T, h, w = x.shape
+    d = jnp.abs(x[1:] - x[:-1])
+    d = jnp.concatenate([d, jnp.zeros((1, h, w), d.dtype)])
+    rows = jnp.arange(h, dtype=jnp.float32) * pool + (pool - 1) / 2
+    cols = jnp.arange(w, dtype=jnp.float32) * pool + (pool - 1) / 2
+
+    def one(dt, s):
+        near = ((rows[:, None] - s[0]) ** 2 + (cols[None, :] - s[1]) ** 2) <= radius**2
+        return jnp.sum(dt * near)
+
+    return lax.map(lambda a: one(*a), (d, source))
+
+
+def _make_population_eval(config: DiscoveryConfig, unflatten, abstract: bool):
+    """(pop f32[P, D], x, e_all, src, starts int[W]) -> (loss f32[P], f1 f32[P], traj f32[P, W, L, 2])."""
+    ecfg = config.extractor
+    L, W = config.window, config.num_windows
+
+    def candidate(flat, xw, ew, sw):
+        params = unflatten(flat)
+        traj = ex.apply_preprocessed(params, xw, ecfg, config.chunk).reshape(W, L, 2)
+        e = ew if abstract else jax.vmap(lambda s, t: ia.proximity_eligible(s, t, config.eps_prox))(sw, traj)
+        loss, f1 = vision_loss(traj, e, config)
+        bad = ~jnp.isfinite(loss)
+        return jnp.where(bad, BAD_FITNESS, loss), jnp.where(bad, 0.0, f1), traj
+
+    def population_eval(pop, x, e_all, src, starts):
+        idx = (starts[:, None] + jnp.arange(L)[None, :]).reshape(-1)
+        xw = x[idx]  # [W*L, h, w], shared by all candidates
+        ew = e_all[idx].reshape(W, L)
+        sw = src[idx].reshape(W, L, -1)
+        # lax.map, not vmap, over candidates: on CPU vmapping the weights was
+        # measured slower (and crashes XLA's CPU runtime on long data).
+        return lax.map(lambda f: candidate(f, xw, ew, sw), pop)
+
+    return population_eval
+
+
+def _program_key(config: DiscoveryConfig) -> DiscoveryConfig:
+    """The config with the fields that only steer the Python search loop reset,
+    so that configs differing only in them share one compiled program."""
+    return dataclasses.replace(
+        config, generations=1, restarts=0, patience=1, min_improvement=0.0,
+        target_f1=None, eps_f1=0.0, activity_radius=None,
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _search_program(config: DiscoveryConfig, abstract: bool):
+    """(es, es_params, step) for a config, cached so that repeated discoveries
+    with the same config and data shapes reuse one compiled program.
+
+    ``step(state, key, starts, pop_in, evaluate_only, x, e_all, src)``: ask,
+    score on the windows ``starts``, tell -- or, with ``evaluate_only``, score
+    ``pop_in`` and leave the state alone (the final evaluation on all frames
+    reuses the compiled CNN). Returns (state, loss f32[P], f1 f32[P], traj
+    f32[P, W, L, 2]).
+    """
+    from evosax.algorithms import CMA_ES, Sep_CMA_ES
+
+    ecfg = config.extractor
+    flat_example, unflatten = ravel_pytree(ex.init_extractor(jax.random.PRNGKey(0), ecfg))
+    Algo = CMA_ES if config.algorithm == "cma_es" else Sep_CMA_ES
+    es = Algo(population_size=config.population, solution=flat_example)
+    # evosax computes its defaults with eager ops (seconds of tiny compiles): jit it.
+    es_params = jax.jit(lambda: es.default_params.replace(std_init=jnp.asarray(config.std_init, jnp.float32)))()
+    pop_eval = _make_population_eval(config, unflatten, abstract)
+
+    @jax.jit
+    def step(state, key, starts, pop_in, evaluate_only, x, e_all, src):
+        k_ask, k_tell = jax.random.split(key)
+        pop_asked, state_a = es.ask(k_ask, state, es_params)
+        pop = jnp.where(evaluate_only, pop_in, pop_asked)
+        fit, f1, traj = pop_eval(pop, x, e_all, src, starts)
+        fit = _bad_fitness(fit)
+        state_t, _ = es.tell(k_tell, pop, fit, state_a, es_params)
+        state = jax.tree.map(lambda a, b: jnp.where(evaluate_only, a, b), state, state_t)
+        return state, fit, f1, traj
+
+    return es, es_params, step
+
+
+@functools.lru_cache(maxsize=16)
+def _make_full_loss(config: DiscoveryConfig, abstract: bool):
+    @jax.jit
+    def full_loss(traj, e_all, src, valid):
+        e = e_all if abstract else ia.proximity_eligible(src, traj, config.eps_prox)
+        loss, f1 = vision_loss(traj, e, config, valid)
+        return _bad_fitness(loss), f1
+
+    return full_loss
+
+
+@partial(jax.jit, static_argnums=(2, 3))
+def _prepare(frames, source, ecfg, abstract):
+    """Preprocessed frames, eligible times of an abstract source, source trajectory."""
+    T = frames.shape[0]
+    x = ex.preprocess(frames, ecfg)
+    if abstract:
+        return x, ia.action_eligible(source), jnp.zeros((T, 2), jnp.float32)
+    return x, jnp.zeros((T,), bool), source.astype(jnp.float32)
+
+
+def _valid_mask(done: np.ndarray) -> np.ndarray:
+    """bool[T]: False on the first frame of each episode after a reset, so no
+    step or velocity change spans a reset (frames t and t+1 with done[t])."""
+    v = np.ones(done.shape, bool)
+    v[1:] &= ~done[:-1]
+    return v
+
+
+def _bad_fitness(f: jax.Array) -> jax.Array:
+    return jnp.where(jnp.isfinite(f), f, BAD_FITNESS)
+
+
+def discover(
+    frames: jax.Array,
+    source: jax.Array,
+    config: DiscoveryConfig = DiscoveryConfig(),
+    key: jax.Array | None = None,
+    *,
+    done: jax.Array | None = None,
+    mask_positions: jax.Array | None = None,
+    mask_size: tuple[int, int] | int = (6, 11),
+    background: jax.Array | float | str = "median",
+    init_params: Any = None,
+    verbose: bool = True,
+) -> DiscoveryResult:
+    """Learn an extractor phi_tar for the object the source interacts with.
+
+    Args:
+        frames: [T, H, W] uint8 or float frames (``Dataset.frames``).
+        source: int[T] primitive actions (abstract source: eligible when the
+            action changed) or f32[T, 2] a learned source object's trajectory
+            (eligible by proximity, Eq. 2).
+        config: static :class:`DiscoveryConfig`.
+        key: PRNG key (required).
+        done: optional bool[T] episode ends (``Dataset.done``): no window and
+            no step spans a reset.
+        mask_positions: optional f32[T, M, 2] positions of M already-learned
+            objects, masked out of every frame first (Sec. III.A) so they are
+            not found again. Include the source object itself.
+        mask_size: (height, width) px of the masked box.
+        background: fill of the masked box: ``"median"`` (the per-pixel
+            temporal median of the frames), a scalar or an [H, W] image.
+        init_params: optional extractor params for the first run's mean
+            (default: a random init).
+        verbose: print one progress line per generation.
+
+    Returns:
+        A :class:`DiscoveryResult`; ``found`` is the stop test of Eq. (4).
+
+    Raises:
+        ValueError / TypeError: empty data, shapes that do not match, fewer
+        frames (within one episode) than a window, a bad source.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(config, DiscoveryConfig):
+        raise TypeError(f"config must be a DiscoveryConfig, got {type(config).__name__}")
+    if key is None:
+        raise ValueError("discover needs an explicit PRNG key")
+    frames = ex._check_frames(frames)
+    T = frames.shape[0]
+    source = _check_source(source, T)
+    abstract = _is_abstract(source)
+    done_np = np.zeros((T,), bool) if done is None else np.asarray(done, bool)
+    if done_np.shape != (T,):
+        raise ValueError(f"done must have shape [T]=({T},), got {done_np.shape}")
+    L = config.window
+    starts_pool = _window_starts_pool(done_np, T, L)
+    if starts_pool.size == 0:
+        raise ValueError(
+            f"no window of {L} frames fits in one episode of the data (T = {T}); "
+            "collect more frames or lower DiscoveryConfig.window"
+        )
+
+    if mask_positions is not None:
+        bg = ex.background_frame(frames) if isinstance(background, str) and background == "median" else background
+        frames = ex.mask_objects(frames, mask_positions, mask_size, bg)
+    ecfg = config.extractor
+    x, e_all, src = _prepare(frames, source, ecfg, abstract)
+    valid = jnp.asarray(_valid_mask(done_np))
+
+    # Window sampling weights: activity near an object source, else uniform.
+    if not abstract and config.activity_radius is not None:
+        act = np.asarray(jax.jit(_activity, static_argnums=(2, 3))(x, src, float(config.activity_radius), ecfg.pool))
+        cs = np.concatenate([[0.0], np.cumsum(act)])
+        wsum = cs[starts_pool + L - 1] - cs[starts_pool]
+        weights = wsum + 1e-3 * max(wsum.mean(), 1e-6)
+    else:
+        weights = np.ones(starts_pool.shape, np.float64)
+    replace = starts_pool.size < config.num_windows
+
+    key, k_init, k_np = jax.random.split(key, 3)
+    if init_params is None:
+        init_params = ex.init_extractor(k_init, ecfg)
+    flat0, unflatten = ravel_pytree(init_params)
+    if flat0.size != ex.num_params(ecfg):
+        raise ValueError(f"init_params has {flat0.size} parameters, the extractor config needs {ex.num_params(ecfg)}")
+    if not bool(jnp.all(jnp.isfinite(flat0))):
+        raise ValueError("init_params has non-finite values")
+    flat0 = flat0.astype(jnp.float32)
+
+    P = config.population
+    es, es_params, step = _search_program(_program_key(config), abstract)
+    full_loss = _make_full_loss(_program_key(config), abstract)
+
+    def strong(tree):
+        # evosax's init returns weak-typed scalars; the step returns strong
+        # ones. Fixing the types up front avoids a second compilation.
+        return jax.tree.map(lambda a: jnp.asarray(a).astype(jnp.asarray(a).dtype), tree)
+
+    rng = np.random.default_rng(ex._key_bits(k_np))
+    p_np = weights / weights.sum()
+    no_pop = jnp.zeros((P, flat0.size), jnp.float32)
+
+    span = config.num_windows * L
+
+    def on_all_frames(cands):
+        """(loss, f1, traj, flat) of the best of <= P candidates on all frames:
+        trajectories from tiles of windows through the same compiled step."""
+        fin = jnp.stack(cands)
+        pop_in = jnp.concatenate([fin, jnp.repeat(fin[-1:], P - fin.shape[0], axis=0)])
+        trajs = np.zeros((P, T, 2), np.float32)
+        for s0 in range(0, T, span):
+            st = np.minimum(s0 + L * np.arange(config.num_windows), T - L).astype(np.int32)
+            _, _, _, tr = step(state, key, st, pop_in, True, x, e_all, src)
+            tr = np.asarray(tr)  # [P, W, L, 2]
+            for w in range(config.num_windows):
+                trajs[:, st[w] : st[w] + L] = tr[:, w]
+        out = None
+        for j in range(fin.shape[0]):
+            loss, f1 = full_loss(jnp.asarray(trajs[j]), e_all, src, valid)
+            loss = float(loss)
+            if out is None or loss < out[0]:
+                out = (loss, float(f1), jnp.asarray(trajs[j]), fin[j])
+        return out
+
+    hist_best, hist_f1, hist_mean = [], [], []
+    best = None
+    total_gen = 0
+    for run in range(config.restarts + 1):
+        key, k_mean, k_es = jax.random.split(key, 3)
+        mean = flat0 if run == 0 else ex.flatten_params(ex.init_extractor(k_mean, ecfg))
+        state = strong(es.init(k_es, mean, es_params))
+        best_run, since = np.inf, 0
+        for g in range(config.generations):
+            t0 = time.perf_counter()
+            key, k_gen = jax.random.split(key)
+            starts = rng.choice(starts_pool, config.num_windows, replace=replace, p=p_np).astype(np.int32)
+            state, fit, f1, _ = step(state, k_gen, starts, no_pop, False, x, e_all, src)
+            fit_np, f1_np = np.asarray(fit), np.asarray(f1)
+            i = int(np.argmin(fit_np))
+            hist_best.append(fit_np[i])
+            hist_f1.append(f1_np[i])
+            hist_mean.append(fit_np.mean())
+            total_gen += 1
+            if verbose:
+                print(
+                    f"[discover] run {run} gen {g + 1}/{config.generations}: best loss {fit_np[i]:+.3f} "
+                    f"F1 {f1_np[i]:.3f} mean loss {fit_np.mean():+.3f} ({time.perf_counter() - t0:.2f} s)",
+                    flush=True,
+                )
+            # Progress is judged on the mean of the better half: the single best
+            # of a generation is a noisy draw (windows are resampled), and one
+            # lucky draw would otherwise stop the run early.
+            elite = float(np.sort(fit_np)[: max(1, P // 2)].mean())
+            if elite < best_run - config.min_improvement:
+                best_run, since = elite, 0
+            else:
+                since += 1
+            if config.target_f1 is not None and f1_np[i] >= config.target_f1:
+                break
+            if since >= config.patience:
+                break
+        cand = on_all_frames([state.best_solution, state.mean])
+        if best is None or cand[0] < best[0]:
+            best = cand
+        if verbose:
+            print(f"[discover] run {run}: F1 on all frames {cand[1]:.3f}", flush=True)
+        # Restart only while nothing convincing was found.
+        goal = config.eps_f1 if config.target_f1 is None else max(config.eps_f1, config.target_f1)
+        if best[1] > goal:
+            break
+    loss, f1, traj, flat = best
+    result = DiscoveryResult(
+        params=unflatten(flat),
+        flat=flat,
+        f1=jnp.asarray(f1, jnp.float32),
+        loss=jnp.asarray(loss, jnp.float32),
+        found=jnp.asarray(f1 > config.eps_f1),
+        trajectory=traj,
+        best_loss=jnp.asarray(np.array(hist_best, np.float32)),
+        best_f1=jnp.asarray(np.array(hist_f1, np.float32)),
+        mean_loss=jnp.asarray(np.array(hist_mean, np.float32)),
+        frames_per_generation=config.window * config.num_windows,
+        wall_time=time.perf_counter() - t_start,
+        extractor=ecfg,
+    )
+    if verbose:
+        print(
+            f"[discover] done: F1 {float(result.f1):.3f} loss {float(result.loss):+.3f} found={bool(result.found)} "
+            f"({total_gen} generations, {result.wall_time:.1f} s)",
+            flush=True,
+        )
+    return result
+
+
+def evaluate(
+    params: Any,
+    frames: jax.Array,
+    source: jax.Array,
+    config: DiscoveryConfig = DiscoveryConfig(),
+    done: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Loss, F1 and trajectory of given extractor params on all frames.
+
+    Frames must already be masked like those given to :func:`discover`.
+    Returns ``(loss f32, f1 f32, trajectory f32[T, 2])``.
+    """
+    frames = ex._check_frames(frames)
+    T = frames.shape[0]
+    source = _check_source(source, T)
+    abstract = _is_abstract(source)
+    done_np = np.zeros((T,), bool) if done is None else np.asarray(done, bool)
+    traj = jax.jit(lambda p, f: ex.apply_extractor(p, f, config.extractor, config.chunk))(params, frames)
+    e_all = ia.action_eligible(source) if abstract else jnp.zeros((T,), bool)
+    src = jnp.zeros((T, 2), jnp.float32) if abstract else source
+    loss, f1 = _make_full_loss(config, abstract)(traj, e_all, src, jnp.asarray(_valid_mask(done_np)))
+    return loss, f1, traj

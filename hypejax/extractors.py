@@ -1,0 +1,472 @@
+"""Object extractors phi(s): a tiny CNN -> heatmap -> (row, col) (Sec. III.A).
+
+The paper represents an object identification function phi_tar(s) as a CNN that
+outputs a heatmap over the image and returns the pixel of highest response. The
+original network: 84x84 input, conv 1->3 3x3, ReLU, conv 3->1 5x5 (106
+parameters with biases), hard argmax. That is the default here
+(``ExtractorConfig()``). Optional structural choices, which
+:mod:`hypejax.discovery` uses to make the black-box search cheaper and the
+output centred on the object:
+
+* ``pool``: the frame is max-pooled by ``pool`` x ``pool`` before the CNN (a 2x2
+  max-pool keeps every 2x2 object at full intensity and quarters the cost);
+  positions are returned in full-resolution pixels.
+* ``symmetric``: every kernel is mirror-symmetric in both axes (parametrised by
+  its top-left quadrant). The response of a symmetric object in a symmetric
+  surround is then symmetric about the object's centre.
+* ``head``: ``"positive"`` (|w2|) or ``"separable"`` (a signed mix of the hidden
+  channels pooled by one non-negative spatial kernel): the heatmap is a
+  non-negative pooling of evidence, so it peaks at the centre of an evidence
+  blob rather than at an edge or beside the object.
+* ``k1=1``: the first conv is pointwise -- three learned ReLU functions of the
+  pixel intensity -- so the evidence map is a function of intensity only.
+* ``readout="centroid"``: the argmax, refined by the centroid of the heatmap's
+  top band in a small window around it. A plateau (a symmetric filter on a
+  wide object) then reads out at its middle instead of its first pixel, and
+  positions get sub-pixel (sub-cell when pooled) precision.
+* ``readout="soft"``: a differentiable soft-argmax (``temperature``).
+
+Coordinates are (row, col) in full-resolution pixels, row 0 at the top, the
+same convention as the environments; a pixel's centre is its integer index.
+
+The convolutions are written as sums of shifted images (static loops over the
+kernel taps, channel-first). On this project's CPUs XLA runs this about 3x
+faster than ``lax.conv_general_dilated`` for such tiny kernels, and it fuses
+ReLU and bias. Padding is SAME with zeros (the heatmap has the input's size).
+
+Parameters are a flax pytree ``{"params": {"w1", "b1", "w2", "b2"}}``;
+``flatten_params`` / ``unflatten_fn`` convert to and from the flat float32
+vector CMA-ES searches over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.flatten_util import ravel_pytree
+
+__all__ = [
+    "ExtractorConfig",
+    "ExtractorCNN",
+    "init_extractor",
+    "num_params",
+    "flatten_params",
+    "unflatten_fn",
+    "preprocess",
+    "heatmaps",
+    "readout",
+    "apply_extractor",
+    "apply_preprocessed",
+    "mask_objects",
+    "background_frame",
+    "READOUTS",
+]
+
+READOUTS = ("argmax", "centroid", "soft")
+HEADS = ("free", "positive", "separable")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtractorConfig:
+    """Static configuration of an extractor (hashable: a jit static argument).
+
+    Attributes:
+        channels: hidden channels of the first conv (original 3).
+        k1: first kernel size (odd; original 3).
+        k2: second kernel size (odd; original 5).
+        pool: max-pool factor applied to the frame first (1 = none); must
+            divide the frame size.
+        symmetric: mirror-symmetric kernels (see module doc).
+        head: the second conv: ``"free"`` (any weights, the original),
+            ``"positive"`` (weights |w|) or ``"separable"`` (a signed mix of
+            the hidden channels, then one spatial kernel with weights |s|);
+            see :class:`ExtractorCNN`.
+        readout: ``"argmax"`` (the paper's hard argmax), ``"centroid"``
+            (argmax refined by the local centroid of the top band) or
+            ``"soft"`` (differentiable soft-argmax with ``temperature``).
+        centroid_radius: half-size of the refinement window, in heatmap cells.
+        centroid_band: cells whose response is within ``band * (max - mean)``
+            of the max count in the centroid, weighted by how far above the
+            band's floor they are (dimensionless, in (0, 1]).
+        temperature: soft-argmax temperature, in heatmap units (> 0); the
+            soft-argmax tends to the argmax as it goes to 0.
+        input_scale: frames are multiplied by it before the CNN; ``None``
+            means 1/255 for integer frames and 1 for float frames.
+    """
+
+    channels: int = 3
+    k1: int = 3
+    k2: int = 5
+    pool: int = 1
+    symmetric: bool = False
+    head: str = "free"
+    readout: str = "argmax"
+    centroid_radius: int = 3
+    centroid_band: float = 0.25
+    temperature: float = 0.05
+    input_scale: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("channels", "k1", "k2", "pool", "centroid_radius"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (0 if name == "centroid_radius" else 1):
+                raise ValueError(f"ExtractorConfig.{name} must be a positive int, got {v!r}")
+        for name in ("k1", "k2"):
+            if getattr(self, name) % 2 != 1:
+                raise ValueError(f"ExtractorConfig.{name} must be odd (SAME padding), got {getattr(self, name)}")
+        if self.head not in HEADS:
+            raise ValueError(f"ExtractorConfig.head must be one of {HEADS}, got {self.head!r}")
+        if self.readout not in READOUTS:
+            raise ValueError(f"ExtractorConfig.readout must be one of {READOUTS}, got {self.readout!r}")
+        if not (0 < self.centroid_band <= 1):
+            raise ValueError(f"ExtractorConfig.centroid_band must be in (0, 1], got {self.centroid_band}")
+        if not (self.temperature > 0):
+            raise ValueError(f"ExtractorConfig.temperature must be > 0, got {self.temperature}")
+
+
+# ------------------------------------------------------------------ kernels
+def _expand_symmetric(q: jax.Array, k: int) -> jax.Array:
+    """Full k x k kernel from its top-left quadrant q[(k+1)//2, (k+1)//2, ...]."""
+    idx = np.array([min(i, k - 1 - i) for i in range(k)])
+    return q[idx][:, idx]
+
+
+def _kernel_shape(k: int, symmetric: bool) -> int:
+    return (k + 1) // 2 if symmetric else k
+
+
+def _shift_conv(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+    """SAME zero-padded 2-D cross-correlation as a sum of shifted images.
+
+    x: f32[Cin, N, H, W]; w: f32[k, k, Cin, Cout]; b: f32[Cout].
+    Returns f32[Cout, N, H, W].
+    """
+    k = w.shape[0]
+    cin, _, H, W = x.shape
+    p = k // 2
+    xp = jnp.pad(x, ((0, 0), (0, 0), (p, p), (p, p)))
+    outs = []
+    for d in range(w.shape[3]):
+        acc = jnp.broadcast_to(b[d], x.shape[1:])
+        for c in range(cin):
+            for i in range(k):
+                for j in range(k):
+                    acc = acc + w[i, j, c, d] * xp[c, :, i : i + H, j : j + W]
+        outs.append(acc)
+    return jnp.stack(outs)
+
+
+def _param_shapes(config: ExtractorConfig) -> dict[str, tuple[int, ...]]:
+    s1 = _kernel_shape(config.k1, config.symmetric)
+    s2 = _kernel_shape(config.k2, config.symmetric)
+    C = config.channels
+    shapes = {"w1": (s1, s1, 1, C), "b1": (C,), "b2": (1,)}
+    if config.head == "separable":
+        shapes["w2"] = (s2, s2, 1, 1)
+        shapes["v2"] = (C,)
+    else:
+        shapes["w2"] = (s2, s2, C, 1)
+    return shapes
+
+
+class ExtractorCNN(nn.Module):
+    """conv k1 (1 -> channels), ReLU, conv k2 (channels -> 1): a heatmap.
+
+    ``__call__(x: f32[N, H, W]) -> f32[N, H, W]`` (already normalised, pooled
+    frames; see :func:`preprocess`). Heads (``ExtractorConfig.head``):
+
+    * ``"free"``: the original's conv, any weights.
+    * ``"positive"``: weights |w2|: the heatmap is a non-negative pooling of
+      ReLU features, so a uniform feature blob peaks at its centre.
+    * ``"separable"``: ``h = sum_c v_c relu_c`` (a signed "evidence" map, which
+      can prefer one intensity over a brighter one), then a non-negative
+      spatial kernel |w2| pools the evidence: centred peaks *and* selectivity,
+      with C + k2^2 instead of C k2^2 weights.
+    """
+
+    config: ExtractorConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg = self.config
+        shapes = _param_shapes(cfg)
+        w1 = self.param("w1", nn.initializers.normal(_scale_w1(cfg)), shapes["w1"])
+        b1 = self.param("b1", nn.initializers.zeros, shapes["b1"])
+        w2 = self.param("w2", nn.initializers.normal(_scale_w2(cfg)), shapes["w2"])
+        b2 = self.param("b2", nn.initializers.zeros, shapes["b2"])
+        if cfg.symmetric:
+            w1 = _expand_symmetric(w1, cfg.k1)
+            w2 = _expand_symmetric(w2, cfg.k2)
+        h = jax.nn.relu(_shift_conv(x[None], w1, b1))
+        if cfg.head == "separable":
+            v2 = self.param("v2", nn.initializers.normal(1.0), shapes["v2"])
+            mix = jnp.tensordot(v2, h, axes=(0, 0))[None]
+            return _shift_conv(mix, jnp.abs(w2), b2)[0]
+        if cfg.head == "positive":
+            w2 = jnp.abs(w2)
+        return _shift_conv(h, w2, b2)[0]
+
+
+# Fan-in scaled normal init: a random extractor already produces a
+# non-degenerate heatmap, a sensible CMA-ES starting mean.
+def _scale_w1(cfg: ExtractorConfig) -> float:
+    return 1.0 / cfg.k1
+
+
+def _scale_w2(cfg: ExtractorConfig) -> float:
+    fan = cfg.k2 if cfg.head == "separable" else cfg.k2 * np.sqrt(cfg.channels)
+    return 1.0 / fan
+
+
+def init_extractor(key: jax.Array, config: ExtractorConfig = ExtractorConfig()) -> dict:
+    """Random extractor parameters: ``{"params": {"w1", "b1", "w2", "b2"}}``.
+
+    The same pytree (and initial scales) as ``ExtractorCNN(config).init``, but
+    drawn by a NumPy generator seeded from ``key``'s bits: deterministic per key
+    and free of any XLA compilation, which matters because discovery restarts
+    draw fresh random means.
+    """
+    _check_config(config)
+    shapes = _param_shapes(config)
+    rng = np.random.default_rng(_key_bits(key))
+    p = {
+        "b1": jnp.zeros(shapes["b1"], jnp.float32),
+        "b2": jnp.zeros(shapes["b2"], jnp.float32),
+        "w1": jnp.asarray(rng.normal(0.0, _scale_w1(config), shapes["w1"]), jnp.float32),
+        "w2": jnp.asarray(rng.normal(0.0, _scale_w2(config), shapes["w2"]), jnp.float32),
+    }
+    if config.head == "separable":
+        p["v2"] = jnp.asarray(rng.normal(0.0, 1.0, shapes["v2"]), jnp.float32)
+    return {"params": p}
+
+
+def _key_bits(key: jax.Array) -> np.ndarray:
+    """uint32 bits of a PRNG key (raw uint32[2] or a typed key)."""
+    if jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    bits = np.asarray(key)
+    if bits.dtype != np.uint32:
+        raise TypeError(f"key must be a PRNG key, got dtype {bits.dtype}")
+    return bits.ravel()
+
+
+def num_params(config: ExtractorConfig = ExtractorConfig()) -> int:
+    """Number of free parameters of an extractor with ``config``."""
+    return int(sum(np.prod(s) for s in _param_shapes(config).values()))
+
+
+def flatten_params(params: Any) -> jax.Array:
+    """Parameters pytree -> f32[num_params] (``jax.flatten_util.ravel_pytree``)."""
+    return ravel_pytree(params)[0]
+
+
+def unflatten_fn(config: ExtractorConfig = ExtractorConfig()) -> Callable[[jax.Array], dict]:
+    """The inverse of :func:`flatten_params` for extractors of ``config``."""
+    example = init_extractor(jax.random.PRNGKey(0), config)
+    return ravel_pytree(example)[1]
+
+
+def _check_config(config: Any) -> None:
+    if not isinstance(config, ExtractorConfig):
+        raise TypeError(f"config must be an ExtractorConfig, got {type(config).__name__}")
+
+
+# ------------------------------------------------------------ preprocessing
+def _check_frames(frames: Any, name: str = "frames") -> jax.Array:
+    frames = jnp.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"{name} must have shape [T, H, W] (one channel), got {frames.shape}")
+    if frames.shape[0] == 0:
+        raise ValueError(f"{name} is empty (T = 0)")
+    if not (jnp.issubdtype(frames.dtype, jnp.integer) or jnp.issubdtype(frames.dtype, jnp.floating)):
+        raise TypeError(f"{name} must be integer or float, got dtype {frames.dtype}")
+    return frames
+
+
+def _input_scale(dtype: Any, config: ExtractorConfig) -> float:
+    if config.input_scale is not None:
+        return float(config.input_scale)
+    return 1.0 / 255.0 if jnp.issubdtype(dtype, jnp.integer) else 1.0
+
+
+def preprocess(frames: jax.Array, config: ExtractorConfig = ExtractorConfig()) -> jax.Array:
+    """Normalise (uint8 -> [0, 1]) and max-pool frames.
+
+    Args:
+        frames: [T, H, W] uint8 or float frames; H and W divisible by ``pool``.
+
+    Returns:
+        f32[T, H // pool, W // pool].
+    """
+    _check_config(config)
+    frames = _check_frames(frames)
+    T, H, W = frames.shape
+    p = config.pool
+    if H % p or W % p:
+        raise ValueError(f"frame size {(H, W)} is not divisible by pool={p}")
+    x = frames.astype(jnp.float32) * _input_scale(frames.dtype, config)
+    if p > 1:
+        x = x.reshape(T, H // p, p, W // p, p).max(axis=(2, 4))
+    return x
+
+
+def heatmaps(params: Any, x: jax.Array, config: ExtractorConfig = ExtractorConfig()) -> jax.Array:
+    """Heatmaps f32[N, h, w] of preprocessed frames x f32[N, h, w]."""
+    return ExtractorCNN(config).apply(params, x)
+
+
+def readout(h: jax.Array, config: ExtractorConfig = ExtractorConfig()) -> jax.Array:
+    """Heatmaps f32[N, h, w] -> positions f32[N, 2] (row, col) in full-res pixels.
+
+    A heatmap cell (i, j) of a ``pool``-pooled frame covers full-res pixels
+    ``pool*i .. pool*i + pool - 1``; its position is their centre.
+    """
+    N, hh, ww = h.shape
+    flat = h.reshape(N, -1)
+    if config.readout == "soft":
+        # Soft-argmax: softmax(h / T) expectation of the cell coordinates.
+        p = jax.nn.softmax(flat / config.temperature, axis=-1).reshape(N, hh, ww)
+        r = jnp.sum(p.sum(axis=2) * jnp.arange(hh, dtype=jnp.float32), axis=1)
+        c = jnp.sum(p.sum(axis=1) * jnp.arange(ww, dtype=jnp.float32), axis=1)
+        pos = jnp.stack([r, c], axis=-1)
+    else:
+        idx = jnp.argmax(flat, axis=-1)
+        pos_i = jnp.stack([idx // ww, idx % ww], axis=-1)
+        pos = pos_i.astype(jnp.float32)
+        if config.readout == "centroid":
+            pos = jax.vmap(lambda hm, pi: _centroid(hm, pi, config))(h, pos_i)
+    # NaN heatmaps (a diverging candidate) must not read out as a valid pixel.
+    bad = ~jnp.all(jnp.isfinite(flat), axis=-1)
+    pos = jnp.where(bad[:, None], jnp.nan, pos)
+    p = config.pool
+    return pos * p + (p - 1) / 2.0
+
+
+def _centroid(hm: jax.Array, pi: jax.Array, config: ExtractorConfig) -> jax.Array:
+    """Centroid of the top band of ``hm`` in a window around the argmax ``pi``."""
+    R = config.centroid_radius
+    m = hm[pi[0], pi[1]]
+    floor = m - config.centroid_band * (m - jnp.mean(hm))
+    hp = jnp.pad(hm, R, constant_values=-jnp.inf)
+    win = lax.dynamic_slice(hp, (pi[0], pi[1]), (2 * R + 1, 2 * R + 1))
+    w = jnp.maximum(win - floor, 0.0)
+    off = jnp.arange(-R, R + 1, dtype=jnp.float32)
+    tot = w.sum()
+    ok = tot > 0
+    safe = jnp.where(ok, tot, 1.0)
+    dr = jnp.sum(w.sum(axis=1) * off) / safe
+    dc = jnp.sum(w.sum(axis=0) * off) / safe
+    # A flat heatmap (max == mean) has no band: keep the argmax.
+    return pi.astype(jnp.float32) + jnp.where(ok, jnp.stack([dr, dc]), 0.0)
+
+
+def _map_chunks(fn: Callable[[jax.Array], jax.Array], x: jax.Array, chunk: int) -> jax.Array:
+    """fn over the leading axis of x in chunks of ``chunk`` (lax.map): bounded memory."""
+    T = x.shape[0]
+    if T <= chunk:
+        return fn(x)
+    n = -(-T // chunk)
+    pad = n * chunk - T
+    xp = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+    out = lax.map(fn, xp.reshape((n, chunk) + x.shape[1:]))
+    return out.reshape((n * chunk,) + out.shape[2:])[:T]
+
+
+def apply_preprocessed(
+    params: Any, x: jax.Array, config: ExtractorConfig = ExtractorConfig(), chunk: int = 256
+) -> jax.Array:
+    """Positions f32[T, 2] (full-res pixels) of preprocessed frames f32[T, h, w]."""
+    return _map_chunks(lambda xc: readout(heatmaps(params, xc, config), config), x, chunk)
+
+
+def apply_extractor(
+    params: Any, frames: jax.Array, config: ExtractorConfig = ExtractorConfig(), chunk: int = 256
+) -> jax.Array:
+    """phi(s) for every frame: f32[T, 2] (row, col) in full-resolution pixels.
+
+    Args:
+        params: extractor parameters (from :func:`init_extractor` or discovery).
+        frames: [T, H, W] uint8 or float frames.
+        config: the extractor's static configuration.
+        chunk: frames per chunk (lax.map over chunks keeps memory at
+            O(chunk * H * W) however long the data is).
+
+    Raises:
+        ValueError: empty data, wrong rank, bad chunk.
+    """
+    _check_config(config)
+    if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a positive int, got {chunk!r}")
+    x = preprocess(frames, config)
+    return apply_preprocessed(params, x, config, chunk)
+
+
+# ------------------------------------------------------------------ masking
+def background_frame(frames: jax.Array) -> jax.Array:
+    """Per-pixel temporal median of ``frames`` [T, H, W] -> [H, W] (same dtype).
+
+    The static part of the scene (walls, most blocks) estimated from pixels
+    only; :func:`mask_objects` paints learned objects over with it.
+    """
+    frames = _check_frames(frames)
+    med = jnp.median(frames.astype(jnp.float32), axis=0)
+    return med.astype(frames.dtype) if jnp.issubdtype(frames.dtype, jnp.integer) else med
+
+
+def mask_objects(
+    frames: jax.Array,
+    positions: jax.Array,
+    size: tuple[int, int] | int,
+    background: jax.Array | float = 0.0,
+) -> jax.Array:
+    """Remove already-learned objects from frames (Sec. III.A, last paragraph).
+
+    The paper "subtracts the mean of a fixed region around an already learned
+    object". Taken literally that lowers but does not remove a bright object
+    (a 191 paddle in a dark 6x12 region keeps about 155), so here the fixed
+    region is *painted with the background* instead: with a static background
+    image (e.g. :func:`background_frame`) the object vanishes and the region
+    looks like the scene behind it; with a scalar it is filled with that value.
+
+    Args:
+        frames: [T, H, W] frames (any dtype; the result has the same dtype).
+        positions: f32[T, M, 2] (row, col) centres of M learned objects per
+            frame, in pixels, as returned by :func:`apply_extractor` (f32[T, 2]
+            is accepted for M = 1). NaN positions mask nothing.
+        size: (height, width) of the masked box, in pixels, centred on the
+            position (rounded to the nearest pixel grid); an int for a square.
+        background: a scalar or an [H, W] image.
+
+    Returns:
+        frames with the boxes replaced by ``background``.
+    """
+    frames = _check_frames(frames)
+    positions = jnp.asarray(positions, jnp.float32)
+    if positions.ndim == 2:
+        positions = positions[:, None, :]
+    T, H, W = frames.shape
+    if positions.ndim != 3 or positions.shape[0] != T or positions.shape[2] != 2:
+        raise ValueError(f"positions must have shape [T={T}, M, 2], got {positions.shape}")
+    if isinstance(size, (int, np.integer)):
+        size = (int(size), int(size))
+    if len(size) != 2 or min(size) < 1:
+        raise ValueError(f"size must be a positive int or (height, width), got {size!r}")
+    sh, sw = size
+    bg = jnp.broadcast_to(jnp.asarray(background, jnp.float32), (H, W))
+    rows = jnp.arange(H, dtype=jnp.float32)
+    cols = jnp.arange(W, dtype=jnp.float32)
+    # Box of sh x sw pixels centred on the position: pixel k is inside when
+    # |k - centre| <= (s - 1) / 2 (+ 0.5 slack so a half-pixel centre gets s px).
+    dr = jnp.abs(rows[None, None, :] - positions[..., 0:1]) <= (sh - 1) / 2.0 + 0.25
+    dc = jnp.abs(cols[None, None, :] - positions[..., 1:2]) <= (sw - 1) / 2.0 + 0.25
+    box = jnp.any(dr[:, :, :, None] & dc[:, :, None, :], axis=1)  # [T, H, W]
+    out = jnp.where(box, bg[None], frames.astype(jnp.float32))
+    if jnp.issubdtype(frames.dtype, jnp.integer):
+        out = jnp.round(out)
+    return out.astype(frames.dtype)

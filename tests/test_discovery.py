@@ -1,0 +1,278 @@
+"""Object discovery: the vision loss (Eqs. 1-3), the CMA-ES search and Eq. (4).
+
+Ground-truth positions (``Dataset.true_pos``) are used here to *check* what
+discovery found; discovery itself only sees frames, actions and learned
+trajectories.
+"""
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from hypejax import data
+from hypejax import discovery as dc
+from hypejax import extractors as ex
+
+PADDLE_MASK = (4, 11)  # covers the 2x7 paddle with a pixel of slack
+
+# Jitted once per config (eager dispatch of many tiny ops is slow on CPU).
+_vl = jax.jit(dc.vision_loss, static_argnames=("config",))
+
+
+@pytest.fixture(scope="module")
+def breakout_data():
+    env, params = envs.make("Breakout")
+    return data.collect_random(env, params, jax.random.PRNGKey(0), 2000)
+
+
+@pytest.fixture(scope="module")
+def paddle(breakout_data):
+    d = breakout_data
+    t0 = time.perf_counter()
+    result = dc.discover(d.frames, d.actions, dc.PADDLE_SEARCH, jax.random.PRNGKey(0), done=d.done, verbose=False)
+    return result, time.perf_counter() - t0
+
+
+def _within(traj, truth, px=2.0):
+    return np.linalg.norm(np.asarray(traj) - np.asarray(truth), axis=1) <= px
+
+
+# ------------------------------------------------------------------- loss
+def _piecewise(T=60, seg=6):
+    """A paddle-like trajectory that reverses every ``seg`` steps, and its turns."""
+    vel = np.where((np.arange(T - 1) // seg) % 2 == 0, 2.0, -2.0)
+    cols = 40.0 + np.concatenate([[0.0], np.cumsum(vel)])
+    traj = np.stack([np.full(T, 70.0), cols], axis=1)
+    turns = np.zeros(T, bool)
+    turns[seg : T - 1 : seg] = True  # c[t]: transition t differs from t-1
+    return jnp.asarray(traj, jnp.float32), jnp.asarray(turns)
+
+
+def test_vision_loss_perfect_and_wrong_eligibility():
+    traj, turns = _piecewise()
+    cfg = dc.DiscoveryConfig()
+    loss, f1 = _vl(traj, turns, cfg)
+    assert float(f1) == pytest.approx(1.0)
+    # Eq. (1): -F1 + lambda * mean step (2 px); the extras vanish here.
+    assert float(loss) == pytest.approx(-1.0 + cfg.lam * 2.0, abs=1e-5)
+    shifted = jnp.roll(turns, 3)
+    _, f1_wrong = _vl(traj, shifted, cfg)
+    assert float(f1_wrong) == 0.0
+    # With a slack of 3 steps the shifted eligibility matches again.
+    _, f1_tol = _vl(traj, shifted, dataclasses.replace(cfg, f1_tolerance=3))
+    assert float(f1_tol) == pytest.approx(1.0)
+
+
+def test_vision_loss_penalties():
+    traj, turns = _piecewise()
+    cfg = dc.DiscoveryConfig()
+    still = jnp.full_like(traj, 30.0)
+    loss_still, f1_still = _vl(still, turns, cfg)
+    assert float(f1_still) == 0.0
+    assert float(loss_still) == pytest.approx(cfg.static_weight)  # never moves
+    off = dataclasses.replace(cfg, static_weight=0.0)
+    assert float(_vl(still, turns, off)[0]) == pytest.approx(0.0, abs=1e-5)
+    # Jumps longer than jump_max pay the hinge on top of lambda * step.
+    jumpy = traj.at[::2, 0].add(40.0)
+    loss_j = _vl(jumpy, turns, cfg)[0]
+    loss_nj = _vl(jumpy, turns, dataclasses.replace(cfg, jump_weight=0.0))[0]
+    assert float(loss_j) > float(loss_nj)
+
+
+def test_vision_loss_jit_and_windows():
+    traj, turns = _piecewise(T=48)
+    cfg = dc.DiscoveryConfig()
+    eager = dc.vision_loss(traj, turns, cfg)
+    jitted = jax.jit(lambda t, e: dc.vision_loss(t, e, cfg))(traj, turns)
+    np.testing.assert_allclose(eager, jitted, rtol=1e-6)
+    # Leading axes are independent windows: two copies score like one.
+    two = _vl(jnp.stack([traj, traj]), jnp.stack([turns, turns]), cfg)
+    np.testing.assert_allclose(two, eager, rtol=1e-5)
+    # Invalid frames: a reset frame breaks neither a step nor a changepoint.
+    valid = jnp.ones(48, bool).at[20].set(False)
+    teleport = traj.at[20].set(jnp.array([5.0, 5.0]))
+    np.testing.assert_allclose(_vl(teleport, turns, cfg, valid)[1], 1.0)
+
+
+def test_vision_loss_champ_variant():
+    traj, turns = _piecewise()
+    cfg = dc.DiscoveryConfig(changepoints="champ")
+    assert float(_vl(traj, turns, cfg)[1]) == pytest.approx(1.0)
+
+
+def test_vision_loss_bad_input():
+    cfg = dc.DiscoveryConfig()
+    nan = jnp.full((10, 2), jnp.nan)
+    assert np.isnan(float(_vl(nan, jnp.zeros(10, bool), cfg)[0]))
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        dc.vision_loss(jnp.zeros((2, 2)), jnp.zeros(2, bool), cfg)
+    with pytest.raises(ValueError, match="e must have shape"):
+        dc.vision_loss(jnp.zeros((10, 2)), jnp.zeros(9, bool), cfg)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="changepoints"):
+        dc.DiscoveryConfig(changepoints="bocpd")
+    with pytest.raises(ValueError, match="algorithm"):
+        dc.DiscoveryConfig(algorithm="pso")
+    with pytest.raises(ValueError, match="window"):
+        dc.DiscoveryConfig(window=2)
+    with pytest.raises(ValueError, match="eps_prox"):
+        dc.DiscoveryConfig(eps_prox=-1.0)
+    with pytest.raises(TypeError, match="ExtractorConfig"):
+        dc.DiscoveryConfig(extractor={"pool": 2})
+
+
+# --------------------------------------------------------------- discovery
+def test_discovers_paddle_from_primitive_actions(paddle, breakout_data):
+    result, wall = paddle
+    ok = _within(result.trajectory, breakout_data.true_pos["paddle"])
+    print(f"\npaddle: {ok.mean():.3f} of 2000 frames within 2 px, F1 {float(result.f1):.3f}, "
+          f"{len(result.best_loss)} generations x {result.frames_per_generation} frames, {wall:.1f} s")
+    assert ok.mean() >= 0.95
+    assert bool(result.found) and float(result.f1) > dc.PADDLE_SEARCH.eps_f1
+    assert result.trajectory.shape == (2000, 2)
+    assert result.best_loss.shape == result.best_f1.shape == result.mean_loss.shape
+    assert np.all(np.isfinite(np.asarray(result.best_loss)))
+    # The returned params reproduce the returned trajectory and F1.
+    loss, f1, traj = dc.evaluate(result.params, breakout_data.frames, breakout_data.actions, dc.PADDLE_SEARCH, breakout_data.done)
+    np.testing.assert_allclose(traj, result.trajectory, atol=1e-3)
+    assert float(f1) == pytest.approx(float(result.f1), abs=1e-5)
+
+
+def test_discovery_is_deterministic(paddle, breakout_data):
+    # A short search (same compiled program as the paddle's) twice per key.
+    d = breakout_data
+    cfg = dataclasses.replace(dc.PADDLE_SEARCH, generations=4, restarts=0)
+    runs = [dc.discover(d.frames, d.actions, cfg, jax.random.PRNGKey(k), done=d.done, verbose=False) for k in (7, 7, 8)]
+    np.testing.assert_array_equal(runs[0].flat, runs[1].flat)
+    np.testing.assert_array_equal(runs[0].best_loss, runs[1].best_loss)
+    assert not np.array_equal(runs[0].flat, runs[2].flat)
+
+
+def test_masked_paddle_gives_no_second_object(paddle, breakout_data):
+    # Eq. (4): with the learned paddle masked out, the primitive actions have
+    # no further object (the ball's motion is not driven by the actions).
+    # One run (no restarts) keeps this in the fast suite; the slow suite's
+    # test_masked_paddle_with_restarts gives the search every restart.
+    d = breakout_data
+    cfg = dataclasses.replace(dc.PADDLE_SEARCH, restarts=0, generations=25)
+    result = dc.discover(
+        d.frames, d.actions, cfg, jax.random.PRNGKey(1), done=d.done,
+        mask_positions=paddle[0].trajectory[:, None], mask_size=PADDLE_MASK, verbose=False,
+    )
+    print(f"\nmasked paddle, actions as source: F1 {float(result.f1):.3f} (eps_F1 {cfg.eps_f1})")
+    assert float(result.f1) < dc.PADDLE_SEARCH.eps_f1
+    assert not bool(result.found)
+    assert float(np.max(result.best_f1)) < paddle[0].f1
+
+
+def test_diverging_candidates_get_finite_bad_fitness(breakout_data):
+    # A NaN or overflowing candidate in the population: its fitness is the
+    # large finite BAD_FITNESS and the CMA-ES state stays finite.
+    cfg = dc.PADDLE_SEARCH
+    es, es_params, step = dc._search_program(dc._program_key(cfg), True)
+    x, e_all, src = dc._prepare(breakout_data.frames, breakout_data.actions, cfg.extractor, True)
+    flat0 = ex.flatten_params(ex.init_extractor(jax.random.PRNGKey(0), cfg.extractor))
+    pop = jnp.tile(flat0, (cfg.population, 1))
+    pop = pop.at[0].set(jnp.nan).at[1].set(1e30)
+    state = es.init(jax.random.PRNGKey(0), flat0, es_params)
+    starts = jnp.arange(cfg.num_windows, dtype=jnp.int32) * cfg.window
+    _, fit, f1, _ = step(state, jax.random.PRNGKey(1), starts, pop, True, x, e_all, src)
+    fit = np.asarray(fit)
+    assert fit[0] == dc.BAD_FITNESS and np.all(np.isfinite(fit)) and np.all(np.isfinite(np.asarray(f1)))
+    assert np.all(fit[2:] < dc.BAD_FITNESS)
+    # Telling the bad fitness keeps the search state finite.
+    new_state, fit2, _, _ = step(state, jax.random.PRNGKey(2), starts, pop, False, x, e_all, src)
+    assert np.all(np.isfinite(np.asarray(new_state.mean))) and np.all(np.isfinite(np.asarray(fit2)))
+
+
+def test_bad_input(breakout_data):
+    d = breakout_data
+    cfg = dc.PADDLE_SEARCH
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="empty"):
+        dc.discover(jnp.zeros((0, 84, 84), jnp.uint8), jnp.zeros((0,), jnp.int32), cfg, key)
+    with pytest.raises(ValueError, match="no window"):
+        dc.discover(d.frames[:20], d.actions[:20], cfg, key)
+    with pytest.raises(ValueError, match="no window"):
+        # Episodes shorter than a window (a reset every 10 frames).
+        dc.discover(d.frames[:200], d.actions[:200], cfg, key, done=np.arange(200) % 10 == 9)
+    with pytest.raises(ValueError, match="steps but there are"):
+        dc.discover(d.frames[:100], d.actions[:99], cfg, key)
+    with pytest.raises(ValueError, match="non-finite"):
+        dc.discover(d.frames[:100], jnp.full((100, 2), jnp.nan), cfg, key)
+    with pytest.raises(ValueError, match="source must be"):
+        dc.discover(d.frames[:100], jnp.zeros((100, 3)), cfg, key)
+    with pytest.raises(ValueError, match="PRNG key"):
+        dc.discover(d.frames[:100], d.actions[:100], cfg)
+    with pytest.raises(ValueError, match="init_params"):
+        bad = jax.tree.map(lambda a: a * jnp.nan, ex.init_extractor(key, cfg.extractor))
+        dc.discover(d.frames[:100], d.actions[:100], cfg, key, init_params=bad)
+
+
+# ------------------------------------------------------------ slow checks
+@pytest.mark.slow
+def test_discovers_ball_from_learned_paddle(paddle):
+    # Ball discovery: the source is the *learned* paddle (its extractor run on
+    # new random play), the paddle is masked out with its learned positions.
+    env, params = envs.make("Breakout")
+    d = data.collect_random(env, params, jax.random.PRNGKey(5), 4000)
+    pad_params = paddle[0].params
+    pad = ex.apply_extractor(pad_params, d.frames, dc.PADDLE_SEARCH.extractor)
+    t0 = time.perf_counter()
+    result = dc.discover(
+        d.frames, pad, dc.BALL_SEARCH, jax.random.PRNGKey(0), done=d.done,
+        mask_positions=pad[:, None], mask_size=(2, 9), verbose=False,
+    )
+    wall = time.perf_counter() - t0
+    ball = np.asarray(d.true_pos["ball"])
+    tp = np.asarray(d.true_pos["paddle"])
+    # Visible: not under the paddle (drawn on top) or its mask.
+    visible = ~((np.abs(ball[:, 0] - 71.5) <= 1.5) & (np.abs(ball[:, 1] - tp[:, 1]) <= 5.5))
+    ok = _within(result.trajectory, ball)[visible]
+    print(f"\nball: {ok.mean():.3f} of {visible.sum()} visible frames within 2 px, F1 {float(result.f1):.3f}, "
+          f"{len(result.best_loss)} generations x {result.frames_per_generation} frames, {wall:.1f} s")
+    assert ok.mean() >= 0.90
+    assert bool(result.found)
+
+
+@pytest.mark.slow
+def test_discovers_pusher_gripper_from_frames():
+    env, params = envs.make("Pusher-pixels")
+    d = data.collect_random(env, params, jax.random.PRNGKey(0), 2000)
+    t0 = time.perf_counter()
+    result = dc.discover(d.frames, d.actions, dc.PADDLE_SEARCH, jax.random.PRNGKey(0), done=d.done, verbose=False)
+    wall = time.perf_counter() - t0
+    ok = _within(result.trajectory, d.true_pos["gripper"])
+    print(f"\ngripper: {ok.mean():.3f} of 2000 frames within 2 px, F1 {float(result.f1):.3f}, {wall:.1f} s")
+    assert ok.mean() >= 0.95
+    assert bool(result.found)
+
+
+@pytest.mark.slow
+def test_sep_cma_es_and_champ_variants_run(breakout_data):
+    d = breakout_data
+    for cfg in (
+        dataclasses.replace(dc.PADDLE_SEARCH, algorithm="sep_cma_es", generations=30),
+        dataclasses.replace(dc.PADDLE_SEARCH, changepoints="champ", generations=30),
+    ):
+        result = dc.discover(d.frames, d.actions, cfg, jax.random.PRNGKey(0), done=d.done, verbose=False)
+        assert np.isfinite(float(result.loss)) and bool(result.found)
+        assert _within(result.trajectory, d.true_pos["paddle"]).mean() >= 0.9
+
+
+@pytest.mark.slow
+def test_masked_paddle_with_restarts(paddle, breakout_data):
+    d = breakout_data
+    result = dc.discover(
+        d.frames, d.actions, dc.PADDLE_SEARCH, jax.random.PRNGKey(2), done=d.done,
+        mask_positions=paddle[0].trajectory[:, None], mask_size=PADDLE_MASK, verbose=False,
+    )
+    assert float(result.f1) < dc.PADDLE_SEARCH.eps_f1
+    assert len(result.best_loss) > dc.PADDLE_SEARCH.patience  # it did search

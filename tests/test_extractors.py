@@ -1,0 +1,224 @@
+"""Object extractors: CNN heatmap -> (row, col), masking, parameter flattening."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax import lax
+
+from hypejax import extractors as ex
+
+CONFIGS = [
+    ex.ExtractorConfig(),  # the original: 84x84, 3x3 then 5x5, argmax
+    ex.ExtractorConfig(symmetric=True, head="positive", readout="centroid"),
+    ex.ExtractorConfig(k1=1, k2=3, pool=2, symmetric=True, head="separable", readout="centroid"),
+    ex.ExtractorConfig(pool=3, readout="soft"),
+]
+
+
+# Jitted once per config: eager op-by-op dispatch of the unrolled convolution
+# would dominate the test time.
+_apply = jax.jit(ex.apply_extractor, static_argnames=("config", "chunk"))
+
+
+def _frame_with_square(r, c, size=2, value=255, shape=(84, 84)):
+    f = np.zeros(shape, np.uint8)
+    f[r : r + size, c : c + size] = value
+    return f
+
+
+def _detector(config):
+    """Hand-set weights: hidden = ReLU(x), heatmap = sum of hidden over the kernel."""
+    p = ex.init_extractor(jax.random.PRNGKey(0), config)["params"]
+    p = jax.tree.map(jnp.zeros_like, p)
+    p["w1"] = jnp.ones_like(p["w1"]) * (1.0 if config.k1 == 1 else 0.0)
+    if config.k1 > 1:
+        c = config.k1 // 2 if not config.symmetric else (config.k1 + 1) // 2 - 1
+        p["w1"] = p["w1"].at[c, c].set(1.0)
+    if config.readout == "argmax":
+        # A unique maximum: the heatmap is the hidden map itself (centre tap).
+        c2 = config.k2 // 2 if not config.symmetric else (config.k2 + 1) // 2 - 1
+        p["w2"] = p["w2"].at[c2, c2].set(1.0)
+    else:
+        p["w2"] = jnp.ones_like(p["w2"])
+    if "v2" in p:
+        p["v2"] = jnp.ones_like(p["v2"])
+    return {"params": p}
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_shapes_and_param_count(config):
+    params = ex.init_extractor(jax.random.PRNGKey(1), config)
+    flat = ex.flatten_params(params)
+    assert flat.shape == (ex.num_params(config),)
+    pos = _apply(params, jnp.zeros((5, 84, 84), jnp.uint8), config)
+    assert pos.shape == (5, 2) and pos.dtype == jnp.float32
+    # Same pytree as flax's own init of the module.
+    flax_params = jax.eval_shape(ex.ExtractorCNN(config).init, jax.random.PRNGKey(0), jnp.zeros((1, 84, 84)))
+    assert jax.tree.structure(flax_params) == jax.tree.structure(params)
+    assert jax.tree.map(jnp.shape, flax_params) == jax.tree.map(jnp.shape, params)
+
+
+def test_original_size():
+    # conv 1->3 3x3 + conv 3->1 5x5 with biases: 30 + 76 = 106 parameters.
+    assert ex.num_params(ex.ExtractorConfig()) == 106
+
+
+@pytest.mark.parametrize("config", CONFIGS[:3])
+def test_flatten_roundtrip(config):
+    params = ex.init_extractor(jax.random.PRNGKey(2), config)
+    back = ex.unflatten_fn(config)(ex.flatten_params(params))
+    jax.tree.map(np.testing.assert_array_equal, params, back)
+
+
+def test_init_deterministic_per_key():
+    c = ex.ExtractorConfig()
+    a = ex.flatten_params(ex.init_extractor(jax.random.PRNGKey(3), c))
+    b = ex.flatten_params(ex.init_extractor(jax.random.PRNGKey(3), c))
+    d = ex.flatten_params(ex.init_extractor(jax.random.PRNGKey(4), c))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, d)
+
+
+def test_shift_conv_matches_lax_conv():
+    key = jax.random.PRNGKey(0)
+    k1, k2, k3 = jax.random.split(key, 3)
+    x = jax.random.normal(k1, (2, 3, 17, 19))  # [Cin, N, H, W]
+    w = jax.random.normal(k2, (5, 5, 2, 4))
+    b = jax.random.normal(k3, (4,))
+    ours = ex._shift_conv(x, w, b)  # [Cout, N, H, W]
+    ref = lax.conv_general_dilated(
+        jnp.moveaxis(x, 0, -1), w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    ) + b
+    np.testing.assert_allclose(ours, jnp.moveaxis(ref, -1, 0), rtol=1e-5, atol=1e-5)
+
+
+def test_symmetric_kernels_are_mirror_symmetric():
+    q = jnp.arange(9.0).reshape(3, 3, 1, 1)
+    k = ex._expand_symmetric(q, 5)[..., 0, 0]
+    np.testing.assert_array_equal(k, k[::-1, :])
+    np.testing.assert_array_equal(k, k[:, ::-1])
+
+
+@settings(max_examples=15, deadline=None)
+@given(r=st.integers(10, 72), c=st.integers(10, 72), which=st.integers(0, 2))
+def test_hand_set_detector_finds_square(r, c, which):
+    config = CONFIGS[which]
+    frame = _frame_with_square(r, c)
+    pos = np.asarray(_apply(_detector(config), frame[None], config))[0]
+    centre = np.array([r + 0.5, c + 0.5])
+    # argmax on full res: one of the square's pixels (0.71 px); pooled or
+    # centroid readouts recover the centre to within a pooled cell.
+    tol = 0.75 if config.pool == 1 else 1.0
+    assert np.all(np.abs(pos - centre) <= tol), (pos, centre)
+
+
+@settings(max_examples=15, deadline=None)
+@given(r=st.integers(10, 70), c=st.integers(10, 70))
+def test_soft_argmax_matches_argmax_at_low_temperature(r, c):
+    hard = ex.ExtractorConfig(k2=3, symmetric=True, readout="centroid")
+    soft = ex.ExtractorConfig(k2=3, symmetric=True, readout="soft", temperature=1e-3)
+    argmax = ex.ExtractorConfig(k2=3, symmetric=True)
+    frame = _frame_with_square(r, c, size=3)  # a 3x3 box filter on it: one maximum
+    params = _detector(hard)
+    ph = _apply(params, frame[None], argmax)
+    ps = _apply(params, frame[None], soft)
+    np.testing.assert_allclose(ph[0], [r + 1, c + 1])
+    np.testing.assert_allclose(ps, ph, atol=1e-2)
+
+
+def test_soft_argmax_is_differentiable():
+    config = ex.ExtractorConfig(readout="soft", temperature=0.5)
+    params = ex.init_extractor(jax.random.PRNGKey(0), config)
+    frame = jnp.asarray(_frame_with_square(30, 40))[None]
+    g = jax.jit(jax.grad(lambda p: ex.apply_extractor(p, frame, config).sum()))(params)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
+    assert any(np.any(x != 0) for x in jax.tree.leaves(g))
+
+
+@pytest.mark.parametrize("config", CONFIGS[1:3])
+def test_jit_equals_nojit_and_chunking(config):
+    params = ex.init_extractor(jax.random.PRNGKey(5), config)
+    frames = jax.random.randint(jax.random.PRNGKey(6), (13, 84, 84), 0, 256).astype(jnp.uint8)
+    with jax.disable_jit():
+        eager = ex.apply_extractor(params, frames[:3], config, chunk=64)
+    jitted = _apply(params, frames, config=config, chunk=64)
+    chunked = _apply(params, frames, config=config, chunk=4)
+    np.testing.assert_allclose(eager, jitted[:3], atol=1e-4)
+    np.testing.assert_allclose(jitted, chunked, atol=1e-4)
+
+
+def test_uint8_and_float_inputs_agree():
+    config = ex.ExtractorConfig(symmetric=True)
+    params = ex.init_extractor(jax.random.PRNGKey(7), config)
+    frames = jax.random.randint(jax.random.PRNGKey(8), (4, 84, 84), 0, 256).astype(jnp.uint8)
+    a = _apply(params, frames, config)
+    b = _apply(params, frames.astype(jnp.float32) / 255.0, config)
+    np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_nan_params_give_nan_positions():
+    config = ex.ExtractorConfig()
+    params = jax.tree.map(lambda a: a * jnp.nan, ex.init_extractor(jax.random.PRNGKey(0), config))
+    pos = _apply(params, jnp.zeros((2, 84, 84), jnp.uint8), config)
+    assert np.all(np.isnan(pos))
+
+
+def test_masking_removes_object():
+    frame = _frame_with_square(70, 30, size=2, value=191)
+    frame[4:8, :] = 76  # a wall elsewhere stays
+    frames = np.stack([frame, frame])
+    pos = jnp.asarray([[[70.5, 30.5]], [[10.0, 10.0]]])
+    out = np.asarray(ex.mask_objects(frames, pos, (2, 2)))
+    assert out.dtype == np.uint8
+    assert out[0, 70:72, 30:32].max() == 0
+    np.testing.assert_array_equal(out[0, 4:8], frame[4:8])
+    np.testing.assert_array_equal(out[1], frame)  # masked elsewhere: object kept
+    # A masked object is no longer what a detector finds.
+    config = ex.ExtractorConfig(symmetric=True)
+    found = _apply(_detector(config), jnp.asarray(out[:1]), config)[0]
+    assert np.linalg.norm(np.asarray(found) - np.array([70.5, 30.5])) > 5
+
+
+def test_masking_with_background_image_and_float_frames():
+    bg = np.full((84, 84), 0.25, np.float32)
+    frame = bg.copy()
+    frame[40:48, 20:28] = 1.0 / 3.0
+    out = ex.mask_objects(frame[None], jnp.asarray([[43.5, 23.5]]), 8, jnp.asarray(bg))
+    np.testing.assert_allclose(out[0], bg)
+    # NaN positions mask nothing.
+    out = ex.mask_objects(frame[None], jnp.full((1, 1, 2), jnp.nan), 8, jnp.asarray(bg))
+    np.testing.assert_array_equal(out[0], frame)
+
+
+def test_background_frame_is_temporal_median():
+    frames = np.zeros((5, 84, 84), np.uint8)
+    frames[:, 4:8] = 76
+    frames[2, 50, 50] = 255  # a transient object
+    bg = np.asarray(ex.background_frame(frames))
+    assert bg[50, 50] == 0 and bg[5, 0] == 76
+
+
+def test_bad_input():
+    config = ex.ExtractorConfig()
+    params = ex.init_extractor(jax.random.PRNGKey(0), config)
+    with pytest.raises(ValueError, match="empty"):
+        ex.apply_extractor(params, jnp.zeros((0, 84, 84)), config)
+    with pytest.raises(ValueError, match="shape"):
+        ex.apply_extractor(params, jnp.zeros((84, 84)), config)
+    with pytest.raises(ValueError, match="divisible"):
+        ex.apply_extractor(params, jnp.zeros((2, 84, 84)), ex.ExtractorConfig(pool=5))
+    with pytest.raises(ValueError, match="chunk"):
+        ex.apply_extractor(params, jnp.zeros((2, 84, 84)), config, chunk=0)
+    with pytest.raises(ValueError, match="odd"):
+        ex.ExtractorConfig(k1=2)
+    with pytest.raises(ValueError, match="readout"):
+        ex.ExtractorConfig(readout="max")
+    with pytest.raises(ValueError, match="head"):
+        ex.ExtractorConfig(head="nope")
+    with pytest.raises(TypeError, match="ExtractorConfig"):
+        ex.apply_extractor(params, jnp.zeros((2, 84, 84)), {"pool": 1})
+    with pytest.raises(ValueError, match="positions"):
+        ex.mask_objects(jnp.zeros((3, 84, 84)), jnp.zeros((2, 1, 2)), 4)
