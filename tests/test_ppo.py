@@ -1,0 +1,344 @@
+"""PPO learner: learning, vmap/jit equivalence, sweeps, GAE with truncation, NaN checks."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import gymnax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from envs.core import Box, Environment
+from hypejax.ppo import (
+    NonFiniteLossError,
+    PPOConfig,
+    PPOHParams,
+    check_finite,
+    compute_gae,
+    make_rollout,
+    make_train,
+)
+
+
+class ActorCritic(nn.Module):
+    """Separate 2x64 tanh actor and critic (the PureJaxRL CartPole network)."""
+
+    num_actions: int
+    hidden: int = 64
+
+    @nn.compact
+    def __call__(self, x):
+        init = nn.initializers.orthogonal(np.sqrt(2))
+        a = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(x))
+        a = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(a))
+        logits = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(0.01))(a)
+        c = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(x))
+        c = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(c))
+        v = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(c)
+        return logits, v[..., 0]
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return gymnax.make("CartPole-v1")
+
+
+SMALL = PPOConfig(num_envs=2, num_steps=8, total_timesteps=2 * 8 * 4,
+                  update_epochs=2, num_minibatches=2)
+
+
+def _close(a, b, rtol=1e-4, atol=1e-5):
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(
+        np.asarray(x), np.asarray(y), rtol=rtol, atol=atol), a, b)
+
+
+# ------------------------------------------------------------------ learning
+def test_ppo_solves_cartpole(cartpole):
+    env, params = cartpole
+    cfg = PPOConfig(num_envs=4, num_steps=128, total_timesteps=100_000)
+    out = jax.jit(make_train(cfg, env, params, ActorCritic(2)))(jax.random.PRNGKey(0))
+    check_finite(out, "cartpole")
+    m = jax.tree.map(np.asarray, out.metrics)
+    assert m["mean_return"].shape == (cfg.num_updates,)
+    assert int(out.total_env_steps) == cfg.num_updates * cfg.batch_size
+    np.testing.assert_array_equal(m["env_steps"], cfg.batch_size * np.arange(1, cfg.num_updates + 1))
+    q = cfg.num_updates * 3 // 4
+    late = (m["mean_return"][q:] * m["episodes"][q:]).sum() / m["episodes"][q:].sum()
+    early = (m["mean_return"][:5] * m["episodes"][:5]).sum() / m["episodes"][:5].sum()
+    assert early < 60  # a random policy balances ~20 steps
+    assert late >= 150, f"late mean return {late:.1f}"
+    # Annealed lr reaches ~0 at the end.
+    assert m["lr"][0] == pytest.approx(cfg.lr) and m["lr"][-1] < cfg.lr / 10
+
+
+@pytest.mark.slow
+def test_ppo_solves_cartpole_full(cartpole):
+    env, params = cartpole
+    cfg = PPOConfig(num_envs=4, num_steps=128, total_timesteps=500_000)
+    out = jax.jit(make_train(cfg, env, params, ActorCritic(2)))(jax.random.PRNGKey(1))
+    m = jax.tree.map(np.asarray, out.metrics)
+    q = cfg.num_updates * 9 // 10
+    late = (m["mean_return"][q:] * m["episodes"][q:]).sum() / m["episodes"][q:].sum()
+    assert late >= 400, f"late mean return {late:.1f}"
+
+
+# ------------------------------------------------------- vmap / jit / seeds
+# Two compiled functions shared by the tests below (compilation dominates).
+@pytest.fixture(scope="module")
+def small(cartpole):
+    env, params = cartpole
+    train = make_train(SMALL, env, params, ActorCritic(2, hidden=16))
+    return train, jax.jit(train), jax.jit(jax.vmap(train))
+
+
+def _hps(**kw):
+    return SMALL.hparams().replace(**kw)
+
+
+def test_vmap_over_seeds_equals_loop(small):
+    _, one, batch = small
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    hp = _hps()
+    batched = batch(keys, PPOHParams.stack([hp] * 3))
+    for i in range(3):
+        single = one(keys[i], hp)
+        _close(jax.tree.map(lambda x: x[i], batched.metrics), single.metrics)
+        _close(jax.tree.map(lambda x: x[i], batched.params), single.params)
+    # Different seeds really differ.
+    assert not np.allclose(batched.metrics["total_loss"][0], batched.metrics["total_loss"][1])
+
+
+def test_deterministic_per_seed(small):
+    _, one, _ = small
+    k = jax.random.PRNGKey(7)
+    a = one(k, _hps())
+    b = one(k, _hps())
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
+    c = one(jax.random.PRNGKey(8), _hps())
+    assert not np.allclose(a.metrics["total_loss"], c.metrics["total_loss"])
+
+
+def test_hparam_sweep_in_one_call(small):
+    _, one, batch = small
+    hps = PPOHParams.stack([
+        _hps(lr=0.0),
+        _hps(lr=1e-3, ent_coef=0.05),
+        _hps(lr=3e-3, clip_eps=0.1, gamma=0.9),
+    ])
+    keys = jnp.stack([jax.random.PRNGKey(0)] * 3)
+    out = batch(keys, hps)
+    # lr = 0 leaves the initial parameters untouched; the others move them.
+    init = ActorCritic(2, hidden=16).init(jax.random.split(jax.random.PRNGKey(0), 3)[1], jnp.zeros(4))
+    p0 = jax.tree.map(lambda x: x[0], out.params)
+    p1 = jax.tree.map(lambda x: x[1], out.params)
+    _close(p0, init, rtol=0, atol=0)
+    assert not all(jax.tree.leaves(jax.tree.map(lambda a, b: np.allclose(a, b), p1, init)))
+    np.testing.assert_allclose(out.metrics["lr"][:, 0], [0.0, 1e-3, 3e-3], rtol=1e-6)
+    # Member 2 of the sweep equals a single run with those hparams.
+    single = one(keys[2], _hps(lr=3e-3, clip_eps=0.1, gamma=0.9))
+    _close(jax.tree.map(lambda x: x[2], out.metrics), single.metrics)
+
+
+def test_hparams_dict_form():
+    from hypejax.ppo import _as_hparams
+
+    _close(_as_hparams(SMALL, None), SMALL.hparams(), rtol=1e-7, atol=0)
+    d = _as_hparams(SMALL, {"lr": 3e-3, "gamma": 0.9})
+    assert float(d.lr) == pytest.approx(3e-3) and float(d.gamma) == pytest.approx(0.9)
+    assert float(d.clip_eps) == pytest.approx(SMALL.clip_eps)
+
+
+# --------------------------------------------------- GAE and truncation
+def _gae_reference(r, v, term, trunc, vfinal, vlast, gamma, lam):
+    T = r.shape[0]
+    adv = np.zeros_like(r)
+    nxt = np.zeros_like(vlast)
+    for t in reversed(range(T)):
+        v_next = v[t + 1] if t + 1 < T else vlast
+        boot = np.where(term[t], 0.0, np.where(trunc[t], vfinal[t], v_next))
+        delta = r[t] + gamma * boot - v[t]
+        done = term[t] | trunc[t]
+        nxt = delta + gamma * lam * np.where(done, 0.0, nxt)
+        adv[t] = nxt
+    return adv, adv + v
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    T=st.integers(1, 12),
+    gamma=st.floats(0.0, 1.0),
+    lam=st.floats(0.0, 1.0),
+)
+def test_compute_gae_matches_numpy(seed, T, gamma, lam):
+    rng = np.random.default_rng(seed)
+    B = 3
+    r, v, vf = (rng.normal(size=(T, B)).astype(np.float32) for _ in range(3))
+    vlast = rng.normal(size=(B,)).astype(np.float32)
+    term = rng.random((T, B)) < 0.2
+    trunc = rng.random((T, B)) < 0.2  # overlaps with term sometimes: term wins
+    adv, tgt = jax.jit(compute_gae)(r, v, term, trunc, vf, vlast, gamma, lam)
+    ref_adv, ref_tgt = _gae_reference(r, v, term, trunc & ~term, vf, vlast, gamma, lam)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(tgt, ref_tgt, rtol=1e-4, atol=1e-4)
+
+
+@struct.dataclass
+class _TinyParams:
+    pass
+
+
+@struct.dataclass
+class _TinyState:
+    t: jax.Array       # step within the episode
+    episode: jax.Array  # episode counter (parity picks how it ends)
+
+
+class _TinyEnv(Environment):
+    """Even episodes terminate after 3 steps, odd ones are truncated after 4.
+
+    obs = [t, episode parity, 1]; reward = 1 + action + t/2.
+    """
+
+    params_cls = _TinyParams
+    state_cls = _TinyState
+    env_name = "Tiny"
+
+    def __init__(self):
+        super().__init__(obs_kind="state")
+
+    def reset_env(self, key, params):
+        return _TinyState(t=jnp.int32(0), episode=jnp.int32(0))
+
+    def step_env(self, key, state, action, params):
+        t = state.t + 1
+        odd = state.episode % 2 == 1
+        term = jnp.logical_and(~odd, t >= 3)
+        trunc = jnp.logical_and(odd, t >= 4)
+        reward = 1.0 + action.astype(jnp.float32) + state.t.astype(jnp.float32) / 2
+        return _TinyState(t=t, episode=state.episode), reward, term, trunc, {}
+
+    def state_obs(self, state, params):
+        return jnp.array([state.t, state.episode % 2, 1.0], jnp.float32)
+
+    @property
+    def num_actions(self):
+        return 2
+
+    def state_space(self, params):
+        return Box(0.0, 10.0, (3,))
+
+
+class _EpisodeCountingTiny(_TinyEnv):
+    # The base class auto-reset restarts from reset_env; carry the episode
+    # counter across resets so that termination and truncation alternate.
+    def step(self, key, state, action, params=None):
+        obs, new_state, r, term, trunc, info = super().step(key, state, action, params)
+        done = term | trunc
+        new_state = new_state.replace(episode=jnp.where(done, state.episode + 1, state.episode))
+        obs = self.state_obs(new_state, params)
+        return obs, new_state, r, term, trunc, info
+
+
+class _LinearValue(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+        v = nn.Dense(1)(x)[..., 0]
+        logits = nn.Dense(2)(x)
+        return logits, v
+
+
+def test_rollout_gae_targets_tiny_env():
+    env = _EpisodeCountingTiny()
+    cfg = PPOConfig(num_envs=2, num_steps=12, total_timesteps=24, gamma=0.9, gae_lambda=0.8)
+    net = _LinearValue()
+    init_runner, rollout = make_rollout(cfg, env, _TinyParams(), net)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros(3))
+    w = np.array([0.5, -2.0, 1.0], np.float32)
+    params["params"]["Dense_0"]["kernel"] = jnp.asarray(w[:, None])
+    params["params"]["Dense_0"]["bias"] = jnp.zeros(1)
+    runner = init_runner(jax.random.PRNGKey(1))
+    ro = jax.jit(rollout)(jax.random.PRNGKey(2), params, runner)
+    term, trunc = np.asarray(ro.terminated), np.asarray(ro.truncated)
+    # Episodes: terminate at t=3 (steps 2, 9), truncate at t=4 (steps 6).
+    np.testing.assert_array_equal(term[:, 0], np.isin(np.arange(12), [2, 9]))
+    np.testing.assert_array_equal(trunc[:, 0], np.isin(np.arange(12), [6]))
+    obs = np.asarray(ro.obs)
+    v = obs @ w
+    np.testing.assert_allclose(ro.value, v, rtol=1e-6)
+    # Final observation of the truncated step: t=4, parity 1.
+    np.testing.assert_allclose(ro.final_value[6], np.array([4, 1, 1.0]) @ w, rtol=1e-6)
+    vfinal = np.zeros_like(v)
+    vfinal[trunc] = np.array([4, 1, 1.0]) @ w
+    r = np.asarray(ro.reward)
+    np.testing.assert_allclose(r, 1 + np.asarray(ro.action) + obs[..., 0] / 2)
+    vlast = np.asarray(ro.last_value)
+    ref_adv, ref_tgt = _gae_reference(r, v, term, trunc, vfinal, vlast, 0.9, 0.8)
+    np.testing.assert_allclose(ro.targets, ref_tgt, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ro.advantages, ref_adv, rtol=1e-5, atol=1e-5)
+    # Bootstrapping from the auto-reset obs instead would be wrong here.
+    wrong, _ = _gae_reference(r, v, term, np.zeros_like(trunc), vfinal, vlast, 0.9, 0.8)
+    assert not np.allclose(wrong[6], ref_adv[6])
+    # Episode statistics: 2 envs x (3 finished episodes) with known returns.
+    ret_sum, len_sum, n = (np.asarray(x) for x in ro.episode_stats)
+    assert int(n) == 6 and int(len_sum) == 2 * (3 + 4 + 3)
+    done = term | trunc
+    episode_of_step = np.cumsum(np.r_[np.zeros((1, 2), bool), done[:-1]], axis=0)
+    assert float(ret_sum) == pytest.approx(r[episode_of_step < 3].sum(), rel=1e-5)
+
+
+# ------------------------------------------------------------ NaN checks
+def test_nonfinite_loss_flagged_and_named(small):
+    _, one, batch = small
+    good = one(jax.random.PRNGKey(0), _hps())
+    check_finite(good, "option_0")  # no error
+    assert int(good.first_nonfinite_update) == -1
+    bad = one(jax.random.PRNGKey(0), _hps(lr=float("nan")))
+    assert not bool(bad.finite)
+    # The first minibatch step of update 0 writes NaN into the params.
+    assert int(bad.first_nonfinite_update) == 0
+    assert not np.asarray(bad.metrics["finite"]).any()
+    with pytest.raises(NonFiniteLossError, match="block_push_3.*update 0"):
+        check_finite(bad, "block_push_3")
+    # Vmapped outputs name the failing run.
+    hps = PPOHParams.stack([_hps(), _hps(lr=float("nan")), _hps()])
+    both = batch(jax.random.split(jax.random.PRNGKey(0), 3), hps)
+    with pytest.raises(NonFiniteLossError, match=r"opt: .*1 of 3 runs: run \(1,\)"):
+        check_finite(both, "opt")
+    with pytest.raises(TypeError, match="learner output"):
+        check_finite({"finite": True}, "x")
+
+
+# ---------------------------------------------------------- bad input
+def test_config_validation():
+    with pytest.raises(ValueError, match="num_minibatches"):
+        PPOConfig(num_envs=3, num_steps=5, num_minibatches=4, total_timesteps=100)
+    with pytest.raises(ValueError, match="total_timesteps"):
+        PPOConfig(num_envs=4, num_steps=128, total_timesteps=100)
+    with pytest.raises(ValueError, match="num_envs"):
+        PPOConfig(num_envs=0)
+    with pytest.raises(ValueError, match="gamma"):
+        PPOConfig(gamma=1.5)
+
+
+def test_bad_inputs_rejected(cartpole):
+    env, params = cartpole
+    with pytest.raises(TypeError, match="PPOConfig"):
+        make_train({"num_envs": 2}, env, params, ActorCritic(2))
+    with pytest.raises(TypeError, match="flax module"):
+        make_train(SMALL, env, params, lambda p, x: x)
+    train = make_train(SMALL, env, params, ActorCritic(2))
+    with pytest.raises(ValueError, match="unknown PPO hparams"):
+        train(jax.random.PRNGKey(0), {"learning_rate": 1e-3})
+
+    class NoValue(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return nn.Dense(2)(x), nn.Dense(2)(x)
+
+    with pytest.raises(ValueError, match="value"):
+        make_train(SMALL, env, params, NoValue())(jax.random.PRNGKey(0))
