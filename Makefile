@@ -5,7 +5,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-test
 BSTAMP := $(VENV)/.installed-bench
 # Two host devices let sharded hot paths use both CPU cores (see README).
-export XLA_FLAGS ?= --xla_force_host_platform_device_count=2
+# Tests run with the default single device (pytest-xdist uses both cores).
+TWO_DEVICES := XLA_FLAGS=--xla_force_host_platform_device_count=2
 
 .PHONY: venv demo test test-slow bench clean
 
@@ -22,7 +23,7 @@ $(BSTAMP): $(STAMP)
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m experiments.breakout --quick
+	$(TWO_DEVICES) $(PY) -m experiments.breakout --quick
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
@@ -31,7 +32,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow tests
 
 bench: $(BSTAMP)
-	$(PY) -m benchmarks.envs
+	$(TWO_DEVICES) $(PY) -m benchmarks.envs
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
