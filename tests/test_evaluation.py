@@ -1,0 +1,214 @@
+"""Hypothesis evaluation (Sec. III.C, Eq. 8): causal test and learn_option_set.
+
+Budgets are tiny: these tests check shapes, accounting, determinism and error
+paths, not learning quality (tests/test_learning.py, slow, does that).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import envs
+from hypejax import evaluation as ev
+from hypejax import hierarchy as H
+from hypejax.ppo import NonFiniteLossError, PPOConfig
+from hypejax.es_policy import ESConfig
+from hypejax.proposal import ProposalConfig, make_hypotheses, propose
+
+GRIPPER = make_hypotheses([[0, 0], [-3, 0], [3, 0]], 0.5)
+
+TINY = ev.EvaluationConfig(
+    learner="ppo",
+    ppo=PPOConfig(num_envs=2, num_steps=16, total_timesteps=64, update_epochs=1, num_minibatches=2),
+    option_env=H.OptionEnvConfig(switch_every=5, use_changepoint=False),
+    eval_envs=2, eval_steps=16, network="mlp", mlp_hidden=(8,), name="gripper",
+)
+
+
+@pytest.fixture(scope="module")
+def pusher():
+    return envs.make("Pusher")
+
+
+@pytest.fixture(scope="module")
+def tiny_result(pusher):
+    env, params = pusher
+    return ev.learn_option_set(
+        jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+        H.state_slice(0), GRIPPER, TINY,
+    )
+
+
+# ------------------------------------------------------------------ causal test
+def test_causal_test_hand_made_numbers():
+    res = ev.causal_test([0.9, 0.30, 0.25, np.nan], [0.2, 0.25, 0.25, 0.1], 0.05)
+    np.testing.assert_allclose(res.diff[:3], [0.7, 0.05, 0.0], atol=1e-6)
+    assert res.passed.tolist() == [True, True, False, False]  # >= is inclusive; NaN fails
+    assert bool(res.confirmed)
+    none = ev.causal_test([0.1, 0.2], [0.1, 0.3], 0.01)
+    assert none.passed.tolist() == [False, False] and not bool(none.confirmed)
+
+
+def test_causal_test_jit_equals_eager():
+    a, b = jnp.array([0.5, 0.1, 0.3]), jnp.array([0.2, 0.2, 0.29])
+    eager = ev.causal_test(a, b, 0.02)
+    jitted = jax.jit(ev.causal_test)(a, b, 0.02)
+    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.floats(-10, 10, width=32), min_size=1, max_size=8),
+    st.floats(-1, 1, width=32),
+    st.floats(-1, 1, width=32),
+)
+def test_causal_test_invariants(learned, shift, eps):
+    learned = np.asarray(learned, np.float32)
+    random = learned - np.float32(shift)
+    res = ev.causal_test(learned, random, eps)
+    assert res.passed.shape == learned.shape
+    np.testing.assert_array_equal(np.asarray(res.passed), np.asarray(res.diff) >= np.float32(eps))
+    assert bool(res.confirmed) == bool(np.asarray(res.passed).any())
+    # Raising the threshold never confirms more options.
+    higher = ev.causal_test(learned, random, eps + 0.5)
+    assert int(higher.passed.sum()) <= int(res.passed.sum())
+
+
+def test_causal_test_bad_shapes():
+    with pytest.raises(ValueError, match="shape"):
+        ev.causal_test([0.1, 0.2], [0.1], 0.0)
+    with pytest.raises(ValueError, match="scalar"):
+        ev.causal_test([0.1], [0.1], [0.0, 1.0])
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="learner"):
+        ev.EvaluationConfig(learner="dqn")
+    with pytest.raises(ValueError, match="network"):
+        ev.EvaluationConfig(network="cnn")
+    with pytest.raises(ValueError, match="eval_steps"):
+        ev.EvaluationConfig(eval_steps=0)
+    with pytest.raises(TypeError, match="PPOConfig"):
+        ev.EvaluationConfig(ppo={"lr": 1.0})
+
+
+# ------------------------------------------------------------------ learn_option_set
+def test_learn_option_set_shapes_and_frames(tiny_result):
+    res = tiny_result
+    K = GRIPPER.num
+    for name in ("learned", "random", "diff", "passed"):
+        assert getattr(res.causal, name).shape == (K,)
+    assert res.hit_learned.shape == (K,) and res.hit_random.shape == (K,)
+    assert res.train_frames == TINY.ppo.num_updates * TINY.ppo.batch_size
+    assert res.eval_frames == 2 * TINY.eval_envs * TINY.eval_steps
+    assert res.frames == res.train_frames + res.eval_frames
+    assert res.metrics["total_loss"].shape == (TINY.ppo.num_updates,)
+    # Rewards are 0-1 per step (Eq. 6), so the per-step means are rates.
+    for x in (res.causal.learned, res.causal.random, res.hit_learned, res.hit_random):
+        assert np.all((np.asarray(x) >= 0) & (np.asarray(x) <= 1))
+    assert res.trained.num_options == K and res.trained.name == "gripper"
+    n_pass = int(np.asarray(res.causal.passed).sum())
+    if n_pass:
+        assert res.option_set.num_options == n_pass and res.reason == ""
+        kept = np.asarray(GRIPPER.means)[np.asarray(res.causal.passed)]
+        np.testing.assert_array_equal(np.asarray(res.option_set.hypotheses.means), kept)
+    else:
+        assert res.option_set is None and "causal test" in res.reason
+
+
+def test_learn_option_set_deterministic(pusher, tiny_result):
+    env, params = pusher
+    again = ev.learn_option_set(
+        jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+        H.state_slice(0), GRIPPER, TINY,
+    )
+    for x, y in zip(jax.tree.leaves(tiny_result.causal), jax.tree.leaves(again.causal)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for x, y in zip(jax.tree.leaves(tiny_result.trained.params), jax.tree.leaves(again.trained.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_subset_keeps_heads_and_adds_to_hierarchy(tiny_result):
+    trained = tiny_result.trained
+    sub = ev.subset(trained, np.array([False, True, True]))
+    assert sub.num_options == 2
+    h = H.hierarchy(5).add(sub)
+    env, params = envs.make("Pusher")
+    obs, _ = env.reset(jax.random.key(3), params)
+    src, tar = jnp.zeros(2), obs[:2]
+    # Head j of the subset is head idx[j] of the full set.
+    logits = jax.jit(lambda s, j: s.logits(j, src, tar, src, tar))
+    for j, k in enumerate([1, 2]):
+        np.testing.assert_allclose(
+            np.asarray(logits(sub, jnp.int32(j))), np.asarray(logits(trained, jnp.int32(k))), rtol=1e-6
+        )
+    assert h.depth == 1 and ev.subset(trained, np.zeros(3, bool)) is None
+
+
+@pytest.mark.slow  # its own compile (~15 s)
+def test_measure_random_is_uniform_rate(pusher):
+    """A random policy over 5 primitives moves the gripper up on ~1/5 of steps."""
+    env, params = pusher
+    hyps = make_hypotheses([[-3, 0]], 0.5)
+    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=H.primitive_actions(),
+                           target=H.state_slice(0), hypotheses=hyps)
+    oenv = H.OptionEnv(env, op, H.OptionEnvConfig(use_changepoint=False))
+    r, hit = jax.jit(lambda k: ev.measure_options(k, oenv, op, None, None, 8, 100))(jax.random.key(1))
+    assert r.shape == (1,) and 0.12 < float(r[0]) < 0.26
+    np.testing.assert_allclose(np.asarray(r), np.asarray(hit))
+
+
+def test_nan_learner_raises_naming_option_set(pusher, tiny_result):
+    """A poisoned (NaN) initialisation makes the PPO losses NaN."""
+    env, params = pusher
+    bad = dataclasses.replace(TINY, name="poisoned-gripper")
+    poisoned = jax.tree.map(lambda p: p * jnp.nan, tiny_result.trained.params)
+    with pytest.raises(NonFiniteLossError, match="poisoned-gripper"):
+        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+                            H.state_slice(0), GRIPPER, bad, init_params=poisoned)
+
+
+def test_no_correlated_interactions_no_option_set(pusher):
+    env, params = pusher
+    T = 50
+    target = np.stack([np.arange(T, dtype=float), np.zeros(T)], 1)
+    hyps = propose(None, target, np.zeros(T, bool), np.ones(T, bool), ProposalConfig())
+    assert hyps.num == 0
+    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+                              H.state_slice(0), hyps, TINY)
+    assert res.option_set is None and res.trained is None and res.frames == 0
+    assert "gripper" in res.reason and "no correlated interactions" in res.reason
+    assert res.causal.passed.shape == (0,) and not bool(res.causal.confirmed)
+
+
+@pytest.mark.slow  # one CMA-ES compile: ~40 s on a loaded 2-core machine
+def test_es_learner_tiny(pusher):
+    env, params = pusher
+    cfg = dataclasses.replace(
+        TINY, learner="es",
+        es=ESConfig(population_size=4, num_generations=2, episodes_per_candidate=1,
+                    episode_length=8, hidden=4),
+    )
+    hyps = make_hypotheses([[-3, 0], [3, 0]], 0.5)
+    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+                              H.state_slice(0), hyps, cfg)
+    # K searches, (population + mean) x episodes x length steps per generation.
+    assert res.train_frames == 2 * 2 * (4 + 1) * 1 * 8
+    assert res.metrics["best_fitness"].shape == (2, 2)
+    assert res.trained.num_options == 2
+
+
+def test_bad_inputs(pusher):
+    env, params = pusher
+    with pytest.raises(TypeError, match="EvaluationConfig"):
+        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+                            H.state_slice(0), GRIPPER, {"learner": "ppo"})
+    with pytest.raises(TypeError, match="Hypotheses"):
+        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+                            H.state_slice(0), np.zeros((2, 2)), TINY)

@@ -1,0 +1,84 @@
+"""HyPE with perfect perception, end to end (slow: minutes each on 2 CPU cores).
+
+Run one at a time: ``python -m pytest -q -m slow tests/test_learning.py -k pusher``.
+Ground truth enters only here, as the expected displacements of each domain.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from hypejax import evaluation as ev
+
+pytestmark = pytest.mark.slow
+
+
+def _match(means, expected, tol):
+    """Every expected displacement has a hypothesis within tol px, and vice versa."""
+    means, expected = np.asarray(means, float), np.asarray(expected, float)
+    d = np.linalg.norm(means[:, None] - expected[None], axis=-1)
+    return bool((d.min(axis=0) <= tol).all() and (d.min(axis=1) <= tol).all())
+
+
+@pytest.fixture(scope="module")
+def pusher():
+    return ev.learn_pusher_hierarchy(jax.random.key(0), verbose=True)
+
+
+@pytest.fixture(scope="module")
+def breakout():
+    return ev.learn_breakout_hierarchy(jax.random.key(0), verbose=True)
+
+
+def test_pusher_gripper_options(pusher):
+    h, rep = pusher
+    g = rep["gripper"]
+    # 4 directions of 3 px (frame-skip 3 x 1 px) and "stay".
+    assert _match(g["hypotheses"], [[0, 0], [-3, 0], [3, 0], [0, -3], [0, 3]], 0.5), g["hypotheses"]
+    assert all(g["passed"]), g
+    hl, hr = np.asarray(g["hit_learned"]), np.asarray(g["hit_random"])
+    assert np.all(hl >= 2.0 * hr) and np.all(hl >= 0.5), (hl, hr)
+    assert h.levels[0].num_options == 5
+
+
+@pytest.mark.xfail(
+    reason="known gap (issue 4): at the default 400k PPO steps no block option passes "
+    "Eq. 8 (best 0.014 vs 0.0008 random per step, eps 0.02); the paper needed ~1.5M",
+    strict=False,
+)
+def test_pusher_block_options(pusher):
+    h, rep = pusher
+    b = rep["block"]
+    assert b["num_hypotheses"] >= 4, b
+    # The four push directions are among the hypotheses (3 px per step).
+    expected = np.array([[-3, 0], [3, 0], [0, -3], [0, 3]], float)
+    d = np.linalg.norm(np.asarray(b["hypotheses"])[:, None] - expected[None], axis=-1)
+    assert (d.min(axis=0) <= 1.0).all(), b["hypotheses"]
+    hl, hr = np.asarray(b["hit_learned"]), np.asarray(b["hit_random"])
+    diff = np.asarray(b["learned"]) - np.asarray(b["random"])
+    pushes = d.argmin(axis=0)
+    # Success clearly above random for every push direction, and the causal test.
+    assert np.all(hl[pushes] >= 2.0 * hr[pushes] + 0.01), (hl, hr)
+    assert np.all(np.asarray(b["passed"])[pushes]), diff
+    assert h.depth == 2
+
+
+def test_breakout_paddle_options(breakout):
+    h, rep = breakout
+    p = rep["paddle"]
+    assert _match(p["hypotheses"], [[0, 0], [0, -2], [0, 2]], 0.5), p["hypotheses"]
+    assert all(p["passed"]), p
+    hl, hr = np.asarray(p["hit_learned"]), np.asarray(p["hit_random"])
+    assert np.all(hl >= 1.5 * hr), (hl, hr)
+
+
+def test_breakout_ball_option(breakout):
+    h, rep = breakout
+    b = rep["ball"]
+    means = np.asarray(b["hypotheses"])
+    # A bounce off the paddle sends the ball up (negative row velocity).
+    assert b["num_hypotheses"] >= 1 and np.any(means[:, 0] < -0.5), means
+    assert any(b["passed"]), b
+    assert h.depth == 2
+    x = rep["extrinsic"]
+    assert max(x["blocks_per_game_options"]) > 2.0 * x["blocks_per_game_random"], x
