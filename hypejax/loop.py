@@ -1,0 +1,1146 @@
+"""The automatic HyPE loop (paper Alg. 1, Sec. III.D), resumable stage by stage.
+
+A small host-side orchestrator holds the hierarchy H and the data D and runs
+
+    random data -> discovery (source: primitive actions) -> Eq. (4) test
+      -> proposal (Eq. 5) -> evaluation (Eqs. 6-8) -> add confirmed set to H
+      -> record data with the learned options
+      -> discovery again from the primitives (learned objects masked), then
+         from each learned object in breadth-first (learning) order -> ...
+
+until an option earns high extrinsic reward (``HyPEConfig.reward_threshold``),
+the frame budget is spent, or no source yields a new confirmed object; the
+reason is reported.
+
+Perception:
+
+* ``"pixels"``: objects' positions come ONLY from the extractors the loop
+  learned (:func:`hypejax.discovery.discover`). An object found while others
+  were masked (Sec. III.A) keeps that masking at run time
+  (:class:`MaskedExtractor`), so it sees frames as it saw them in discovery.
+* ``"state"`` (perfect perception, the paper's pusher setting): objects are the
+  (row, col) slices of the state vector; discovery is skipped and the Eq. (4)
+  test is run on the slices' own trajectories ("proposal starts from pairs").
+
+Ground truth (``env.true_positions``) is never read here: data are recorded by
+this module's own scan, which calls only ``reset``/``step``/``render``.
+
+Stages and resumption: every stage is a pure function of the loop state and a
+key derived from the base key and the stage index
+(``jax.random.fold_in(key, index)``), so a run resumed from the checkpoint of
+stage k (``run_dir/stages/NN_name``, :mod:`hypejax.checkpoint`) continues
+exactly as the uninterrupted run. Data chunks are stored once, in the stage
+that recorded them. Checkpoints carry the config hash, env and key; a
+mismatch is refused.
+
+Every env frame any stage used is counted in a per-stage ledger (discovery and
+proposal reuse D and cost nothing; evaluation reports its own frames). Every
+decision is logged to ``run_dir/metrics.jsonl`` and, with ``verbose``, printed
+as one progress line per stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import json
+import shutil
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.core import Environment, make
+from hypejax import changepoints as cp
+from hypejax import checkpoint
+from hypejax import discovery as disc
+from hypejax import extractors as ex
+from hypejax import hierarchy as hi
+from hypejax import interactions as ia
+from hypejax import proposal as prop
+from hypejax.networks import NUM_FEATURES
+
+__all__ = [
+    "HyPEConfig",
+    "HyPEResult",
+    "MaskedExtractor",
+    "run",
+    "config_hash",
+    "record",
+    "score_options",
+    "object_positions",
+    "PERCEPTIONS",
+]
+
+PERCEPTIONS = ("pixels", "state")
+LOG_NAME = "metrics.jsonl"
+
+
+def _evaluation():
+    # Imported lazily: hypejax.evaluation is a sibling module under active
+    # development; the loop only needs it when an evaluation stage runs.
+    return importlib.import_module("hypejax.evaluation")
+
+
+# ------------------------------------------------------------------- config
+@dataclasses.dataclass(frozen=True)
+class HyPEConfig:
+    """Static configuration of one HyPE run (hashable; see :func:`config_hash`).
+
+    Attributes:
+        env_name: ``envs.make`` name ("Breakout", "Pusher", "Pusher-pixels").
+        perception: ``"pixels"`` (learned extractors) or ``"state"`` (the
+            state vector's (row, col) slices, perfect perception).
+        env_overrides: ``(field, value)`` pairs for the env params.
+        random_frames: frames of random play that start D (Alg. 1).
+        hold_mean: mean steps a random action / option is held (geometric).
+        record_frames: frames recorded with the learned options after each
+            confirmed option set (joins D).
+        discovery_primitive / discovery_object: discovery configs for the
+            primitive-action source and for object sources.
+        mask_size: (h, w) px box painted over learned objects (Sec. III.A).
+        eps_f1_state: perfect perception: Eq. (4) thresholds for the
+            primitive source and for object sources.
+        direction_threshold: px/frame velocity change counted as a
+            changepoint of a target trajectory (proposal, perfect perception).
+        eps_prox: Eq. (2) proximity (px) for object sources in proposal.
+        proposal: DP-GMM proposal config (Eq. 5).
+        reward_proposal: reward-object proposal (Sec. IV.A).
+        evaluation: one ``hypejax.evaluation.EvaluationConfig`` per hierarchy
+            level being learned (level 1, 2, ...; the last is reused); None =
+            that module's default.
+        reward_threshold: stop when an option's extrinsic return per episode
+            reaches this (Breakout: blocks per game; Pusher: success rate).
+        score_envs, score_steps: extrinsic score of each top option: one
+            episode per env slot, capped at ``score_steps`` steps (frames
+            counted).
+        frame_budget: stop before a stage once this many env frames are spent.
+        max_iterations: most option sets tried (evaluations) in one run.
+        max_stages: stop after this many stages in this call (None = no
+            limit). Not part of the config hash: a run stopped by it resumes.
+    """
+
+    env_name: str = "Breakout"
+    perception: str = "pixels"
+    env_overrides: tuple = ()
+    random_frames: int = 2000
+    hold_mean: float = 9.0
+    record_frames: int = 4000
+    discovery_primitive: disc.DiscoveryConfig = disc.PADDLE_SEARCH
+    discovery_object: disc.DiscoveryConfig = disc.BALL_SEARCH
+    mask_size: tuple = (6, 11)
+    eps_f1_state: tuple = (0.3, 0.05)
+    direction_threshold: float = 0.5
+    eps_prox: float = 10.0
+    proposal: prop.ProposalConfig = prop.ProposalConfig()
+    reward_proposal: prop.RewardProposalConfig = prop.RewardProposalConfig()
+    evaluation: tuple = (None,)
+    reward_threshold: float = 20.0
+    score_envs: int = 8
+    score_steps: int = 2000
+    frame_budget: int = 200_000
+    max_iterations: int = 6
+    max_stages: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.perception not in PERCEPTIONS:
+            raise ValueError(f"HyPEConfig.perception must be one of {PERCEPTIONS}, got {self.perception!r}")
+        for name in ("random_frames", "record_frames", "score_envs", "score_steps", "frame_budget", "max_iterations"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"HyPEConfig.{name} must be a positive int, got {v!r}")
+        if self.max_stages is not None and (not isinstance(self.max_stages, int) or self.max_stages < 0):
+            raise ValueError(f"HyPEConfig.max_stages must be None or an int >= 0, got {self.max_stages!r}")
+        if not (self.hold_mean >= 1):
+            raise ValueError(f"HyPEConfig.hold_mean must be >= 1 (steps), got {self.hold_mean!r}")
+        if not isinstance(self.evaluation, tuple) or len(self.evaluation) < 1:
+            raise ValueError("HyPEConfig.evaluation must be a non-empty tuple (one config per level)")
+        if len(self.eps_f1_state) != 2:
+            raise ValueError(f"HyPEConfig.eps_f1_state must be (primitive, object), got {self.eps_f1_state!r}")
+
+    def evaluation_for(self, level: int):
+        """EvaluationConfig for learning hierarchy level ``level`` (1-based)."""
+        cfg = self.evaluation[min(level, len(self.evaluation)) - 1]
+        return _evaluation().EvaluationConfig() if cfg is None else cfg
+
+    @staticmethod
+    def quick(env: str = "breakout", perception: str | None = None) -> "HyPEConfig":
+        """A couple of minutes on a 2-core CPU (small budgets everywhere)."""
+        return _preset(env, perception, quick=True)
+
+    @staticmethod
+    def full(env: str = "breakout", perception: str | None = None) -> "HyPEConfig":
+        """Budgets in the paper's range (tens of minutes to hours on a CPU)."""
+        return _preset(env, perception, quick=False)
+
+
+def _eval_config(learner: str, quick: bool, level: int, name: str, eps_prox: float):
+    """EvaluationConfig presets (the evaluation module's defaults otherwise)."""
+    ev = _evaluation()
+    base = ev.EvaluationConfig()
+    oenv = dataclasses.replace(base.option_env, eps_prox=eps_prox)
+    if learner == "ppo":
+        total = (12288 if level == 1 else 16384) if quick else (30_000 if level == 1 else 1_500_000)
+        ppo = dataclasses.replace(base.ppo, total_timesteps=total, lr=1e-3 if quick else base.ppo.lr)
+        return dataclasses.replace(
+            base, learner="ppo", ppo=ppo, option_env=oenv, name=name,
+            eval_envs=4 if quick else 8, eval_steps=100 if quick else 200,
+        )
+    es = dataclasses.replace(
+        base.es, population_size=10, num_generations=3 if quick else 30,
+        episodes_per_candidate=1 if quick else 4, episode_length=150 if quick else 300,
+    )
+    # Eq. (8) per env step: a ball meets the paddle at most about once per
+    # ~100 steps (up to the blocks and back), so a per-step threshold of the
+    # paddle's size (0.05) could never pass; 0.002 is a bounce per 500 steps
+    # more than random play.
+    return dataclasses.replace(
+        base, learner="es", es=es, option_env=oenv, name=name, eps_causal=0.002,
+        eval_envs=4 if quick else 8, eval_steps=200 if quick else 400,
+    )
+
+
+def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
+    env = env.lower()
+    if env == "breakout":
+        if perception not in (None, "pixels"):
+            raise ValueError("Breakout runs from pixels only")
+        prim = disc.PADDLE_SEARCH
+        obj = disc.BALL_SEARCH
+        if quick:
+            prim = dataclasses.replace(prim, generations=20, restarts=0, patience=8)
+            obj = dataclasses.replace(obj, generations=20, restarts=0, patience=8)
+        return HyPEConfig(
+            env_name="Breakout",
+            perception="pixels",
+            env_overrides=(("max_steps_in_episode", 2000 if quick else 20_000),),
+            random_frames=1500 if quick else 2000,
+            hold_mean=9.0,
+            record_frames=3000 if quick else 6000,
+            discovery_primitive=prim,
+            discovery_object=obj,
+            eps_prox=obj.eps_prox,
+            # Ball bounces are rare: the quick run's few thousand frames give
+            # ~25 of them, so its n_DPGMM is below the original's 15-20.
+            proposal=dataclasses.replace(prop.ProposalConfig(), min_count=8 if quick else 15),
+            evaluation=(_eval_config("ppo", quick, 1, "paddle-level", 8.0), _eval_config("es", quick, 2, "ball-level", obj.eps_prox)),
+            reward_threshold=20.0,
+            score_envs=4 if quick else 8,
+            score_steps=400 if quick else 4000,
+            frame_budget=60_000 if quick else 200_000,
+            max_iterations=3 if quick else 6,
+        )
+    if env == "pusher":
+        perception = perception or "state"
+        return HyPEConfig(
+            env_name="Pusher" if perception == "state" else "Pusher-pixels",
+            perception=perception,
+            random_frames=1000 if quick else 2000,
+            hold_mean=3.0,
+            record_frames=2000 if quick else 10_000,
+            discovery_primitive=dataclasses.replace(disc.PADDLE_SEARCH, generations=20 if quick else 40),
+            discovery_object=dataclasses.replace(disc.BALL_SEARCH, generations=20 if quick else 60),
+            eps_f1_state=(0.3, 0.02),
+            eps_prox=8.0,
+            proposal=dataclasses.replace(prop.ProposalConfig(), min_count=10 if quick else 15),
+            evaluation=(_eval_config("ppo", quick, 1, "level-1", 8.0), _eval_config("ppo", quick, 2, "level-2", 8.0)),
+            reward_threshold=0.5,
+            score_envs=4 if quick else 32,
+            score_steps=300,
+            frame_budget=80_000 if quick else 5_000_000,
+            max_iterations=3 if quick else 6,
+        )
+    raise ValueError(f"no preset for env {env!r}; expected 'breakout' or 'pusher'")
+
+
+def config_hash(config: HyPEConfig) -> str:
+    """SHA-256 (16 hex) of the config's repr, without ``max_stages``."""
+    text = repr(dataclasses.replace(config, max_stages=None))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------- masked extractor
+@dataclasses.dataclass(frozen=True)
+class MaskedExtractor:
+    """``fn(params, obs) -> float32[2]``: a discovered CNN that first paints over
+    the objects that were masked when it was discovered (Sec. III.A).
+
+    ``masks``: the perception callables of those objects (each
+    ``fn(params, obs) -> float[2]``); params ``{"net": cnn, "masks": {"0":
+    ..., "1": ...}, "background": [H, W] frame}``. Frozen and hashable, so
+    equal extractors share compiled code.
+    """
+
+    config: ex.ExtractorConfig = ex.ExtractorConfig()
+    masks: tuple = ()
+    mask_size: tuple = (6, 11)
+
+    def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
+        frame = jnp.asarray(obs)[None]
+        if self.masks:
+            pts = jnp.stack(
+                [jnp.asarray(fn(params["masks"][str(i)], obs), jnp.float32) for i, fn in enumerate(self.masks)]
+            )
+            frame = ex.mask_objects(frame, pts[None], tuple(self.mask_size), params["background"])
+        return ex.apply_extractor(params["net"], frame, self.config)[0]
+
+
+# ----------------------------------------------- static-structure specs
+# Checkpoints hold arrays and JSON, never pickles. Static structure (flax
+# modules, frozen dataclasses such as extractor configs) is written as a JSON
+# spec naming a class of this project and its fields, and rebuilt only from
+# modules of this project.
+_ALLOWED_PREFIXES = ("hypejax.", "envs.")
+
+
+def _to_spec(obj: Any) -> Any:
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, (tuple, list)):
+        return {"__tuple__": [_to_spec(o) for o in obj]}
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        cls = type(obj)
+        fields = {
+            f.name: _to_spec(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if f.init and f.name not in ("parent", "name")
+        }
+        return {"__class__": f"{cls.__module__}:{cls.__qualname__}", "fields": fields}
+    raise TypeError(f"cannot write {type(obj).__name__} into a checkpoint spec")
+
+
+def _from_spec(spec: Any) -> Any:
+    if spec is None or isinstance(spec, (bool, int, float, str)):
+        return spec
+    if isinstance(spec, list):
+        return tuple(_from_spec(s) for s in spec)
+    if "__tuple__" in spec:
+        return tuple(_from_spec(s) for s in spec["__tuple__"])
+    mod_name, qual = spec["__class__"].split(":")
+    if not mod_name.startswith(_ALLOWED_PREFIXES):
+        raise checkpoint.CheckpointError(f"checkpoint names class {spec['__class__']!r} outside this project; refusing")
+    obj = importlib.import_module(mod_name)
+    for part in qual.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and dataclasses.is_dataclass(obj)):
+        raise checkpoint.CheckpointError(f"checkpoint class {spec['__class__']!r} is not a dataclass")
+    return obj(**{k: _from_spec(v) for k, v in spec["fields"].items()})
+
+
+def _perception_spec(p: hi.Perception) -> dict:
+    return {"kind": p.kind, "start": p.start, "extractor": _to_spec(p.extractor)}
+
+
+def _perception_from(spec: dict, params: Any) -> hi.Perception:
+    if spec["kind"] != "extractor":
+        params = None
+    return hi.Perception(kind=spec["kind"], start=spec["start"], extractor=_from_spec(spec["extractor"]), params=params)
+
+
+def _dictify(tree: Any) -> Any:
+    """Tuples/lists -> dicts with string keys, so checkpoint.load(like=None)
+    restores exactly this nesting (it returns dicts keyed by path parts)."""
+    if isinstance(tree, dict):
+        return {str(k): _dictify(v) for k, v in tree.items()}
+    if isinstance(tree, (tuple, list)):
+        return {str(i): _dictify(v) for i, v in enumerate(tree)}
+    if tree is None:
+        return {}
+    return np.asarray(tree)
+
+
+def _jaxify(tree: Any) -> Any:
+    return jax.tree.map(jnp.asarray, tree)
+
+
+# ----------------------------------------------------------------- data
+def _geometric(key: jax.Array, mean: float) -> jax.Array:
+    p = 1.0 / mean
+    if p >= 1:
+        return jnp.int32(1)
+    u = jax.random.uniform(key, minval=1e-7, maxval=1.0)
+    return jnp.maximum(1, jnp.ceil(jnp.log(u) / jnp.log1p(-p))).astype(jnp.int32)
+
+
+def record(
+    env: Environment,
+    env_params: Any,
+    key: jax.Array,
+    num_frames: int,
+    h: hi.Hierarchy,
+    hold_mean: float,
+) -> dict[str, np.ndarray]:
+    """Play of random top-level options of ``h`` (primitives when empty), each
+    held for a Geometric(1/hold_mean) number of steps; a new hold draws a
+    different option. One jitted scan; reads only observations (never
+    ``true_positions``).
+
+    Returns numpy arrays with leading axis T = ``num_frames``: ``obs`` (the
+    observation before action t: [T, 84, 84] frames or [T, D] states),
+    ``actions`` int32[T] primitive actions, ``options`` int32[T] top-level
+    option held, ``done`` bool[T], ``reward`` float32[T].
+    """
+    out = _record_jit(env, env_params, key, int(num_frames), h, float(hold_mean))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+@partial(jax.jit, static_argnames=("env", "num_frames", "hold_mean"))
+def _record_jit(env, env_params, key, num_frames, h, hold_mean):
+    # Module level so that equal envs/hierarchy structures reuse one program.
+    n_top = h.num_top
+    key, k_reset = jax.random.split(key)
+    obs, state = env.reset(k_reset, env_params)
+    hs = hi.init_hstate(h, obs)
+
+    def body(c, k):
+        obs, state, hs, opt, left = c
+        k_new, k_first, k_len, k_act, k_step = jax.random.split(k, 5)
+        other = jax.random.randint(k_new, (), 1, max(n_top, 2), dtype=jnp.int32)
+        first = jax.random.randint(k_first, (), 0, n_top, dtype=jnp.int32)
+        new = jnp.where(opt < 0, first, (opt + other) % n_top) if n_top > 1 else jnp.int32(0)
+        start = left <= 0
+        opt = jnp.where(start, new, opt)
+        left = jnp.where(start, _geometric(k_len, hold_mean), left) - 1
+        if h.depth:
+            a, hs2 = hi.act(k_act, h, hs, obs, opt)
+        else:
+            a, hs2 = opt, hs
+        obs2, state2, r, term, trunc, _ = env.step(k_step, state, a, env_params)
+        done = term | trunc
+        if h.depth:
+            fresh = hi.init_hstate(h, obs2)
+            hs2 = jax.tree.map(lambda x, y: jnp.where(done, x, y), fresh, hs2)
+        out = dict(obs=obs, actions=jnp.asarray(a, jnp.int32), options=opt, done=done, reward=r)
+        return (obs2, state2, hs2, opt, left), out
+
+    c0 = (obs, state, hs, jnp.int32(-1), jnp.int32(0))
+    _, out = jax.lax.scan(body, c0, jax.random.split(key, num_frames))
+    return out
+
+
+
+def _concat(chunks: list[dict]) -> dict[str, np.ndarray]:
+    out = {}
+    for k in chunks[0]:
+        parts = [np.asarray(c[k]) for c in chunks]
+        if k == "done":
+            # No window or displacement may span the seam between chunks.
+            parts = [p.copy() for p in parts]
+            for p in parts[:-1]:
+                p[-1] = True
+        out[k] = np.concatenate(parts)
+    return out
+
+
+def object_positions(perception: hi.Perception, obs: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """f32[T, 2] positions of one located object on observations [T, ...]."""
+    obs = jnp.asarray(obs)
+    T = obs.shape[0]
+    pad = (-T) % chunk
+    x = jnp.concatenate([obs, jnp.repeat(obs[-1:], pad, axis=0)]) if pad else obs
+    x = x.reshape((-1, chunk) + obs.shape[1:])
+    out = _positions_jit(perception, x).reshape(-1, 2)[:T]
+    return np.asarray(out, np.float32)
+
+
+@jax.jit
+def _positions_jit(p: hi.Perception, xs: jax.Array) -> jax.Array:
+    return jax.lax.map(lambda xc: jax.vmap(lambda o: hi.locate(p, o, jnp.int32(0)))(xc), xs)
+
+
+def score_options(
+    env: Environment,
+    env_params: Any,
+    key: jax.Array,
+    h: hi.Hierarchy,
+    num_envs: int,
+    num_steps: int,
+    greedy: bool = False,
+    random_policy: bool = False,
+) -> np.ndarray:
+    """Extrinsic return per episode of holding each top option of ``h`` (each
+    primitive when ``h`` is empty): f32[num_top]; with ``random_policy`` the
+    return of uniformly random primitive actions instead: f32[1].
+
+    Each of ``num_envs`` slots plays one episode (capped at ``num_steps``
+    steps; later steps of the slot score nothing). Uses ``num_top * num_envs
+    * num_steps`` frames.
+    """
+
+    return np.asarray(_score_jit(env, env_params, key, h, int(num_envs), int(num_steps), bool(greedy), bool(random_policy)))
+
+
+@partial(jax.jit, static_argnames=("env", "num_envs", "num_steps", "greedy", "random_policy"))
+def _score_jit(env, env_params, key, h, num_envs, num_steps, greedy, random_policy):
+    def one(key, option):
+        key, k0 = jax.random.split(key)
+        obs, state = env.reset(k0, env_params)
+        hs = hi.init_hstate(h, obs)
+
+        def body(c, k):
+            obs, state, hs, ret, done = c
+            k_act, k_step = jax.random.split(k)
+            if random_policy:
+                a = jax.random.randint(k_act, (), 0, env.num_actions, dtype=jnp.int32)
+            elif h.depth:
+                a, hs = hi.act(k_act, h, hs, obs, option, greedy)
+            else:
+                a = option
+            obs, state, r, term, trunc, _ = env.step(k_step, state, a, env_params)
+            ret = ret + jnp.where(done, 0.0, r)
+            return (obs, state, hs, ret, done | term | trunc), None
+
+        (_, _, _, ret, _), _ = jax.lax.scan(
+            body, (obs, state, hs, jnp.float32(0), jnp.bool_(False)), jax.random.split(key, num_steps)
+        )
+        return ret
+
+    n_top = 1 if random_policy else h.num_top
+    keys = jax.random.split(key, n_top * num_envs).reshape(n_top, num_envs, -1)
+    opts = jnp.arange(n_top, dtype=jnp.int32)
+    f = jax.vmap(lambda ks, o: jax.vmap(lambda k: one(k, o))(ks))
+    return f(keys, opts).mean(axis=1)
+
+
+# --------------------------------------------------------------- result
+@dataclasses.dataclass
+class HyPEResult:
+    """Outcome of :func:`run`.
+
+    hierarchy: the learned :class:`hypejax.hierarchy.Hierarchy`.
+    objects: per learned object a dict ``name``, ``source``, ``level``, ``f1``
+        and ``perception`` (a :class:`hypejax.hierarchy.Perception`; its
+        extractor is the object's phi).
+    log: the decisions logged (dicts, also in ``metrics.jsonl``).
+    frames: all env frames used by every stage; ``ledger`` per stage name.
+    stages: ``[{"name", "frames", "wall_s"}]``; ``curve``: ``[[frames, score]]``
+        the best extrinsic score after each scoring; ``score``: the last.
+    finished: the loop ended (success, budget, or exhausted), False when
+        stopped by ``max_stages``; ``success``: an option reached
+        ``reward_threshold``; ``reason``: why it ended.
+    data: the final D (numpy: obs, actions, options, done, reward).
+    """
+
+    hierarchy: hi.Hierarchy
+    objects: list
+    log: list
+    frames: int
+    ledger: dict
+    stages: list
+    curve: list
+    score: float
+    finished: bool
+    success: bool
+    reason: str
+    data: dict
+
+
+# ------------------------------------------------------------ the loop
+class _Loop:
+    def __init__(self, env, env_params, config: HyPEConfig, key, run_dir, verbose):
+        self.env, self.env_params, self.config = env, env_params, config
+        self.key = key
+        self.run_dir = None if run_dir is None else Path(run_dir)
+        self.verbose = verbose
+        self.meta = {
+            "config_hash": config_hash(config),
+            "env": env.name + ("" if config.perception == "pixels" else "-state"),
+            "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key).tolist(),
+        }
+        # host state (JSON) and arrays
+        self.s: dict[str, Any] = {
+            "stage": 0, "phase": "random", "source_ptr": 0, "objects": [], "levels": [],
+            "candidate": None, "hypotheses": None, "data_stages": [], "ledger": {}, "stages": [],
+            "curve": [], "log_lines": 0, "reason": "", "success": False, "finished": False,
+            "iterations": 0, "added_since_sweep": False,
+        }
+        self.hier = hi.hierarchy(env.num_actions)
+        self.perceptions: list[hi.Perception] = []
+        self.candidate_params: Any = None
+        self.hyps: prop.Hypotheses | None = None
+        self.data_chunks: list[dict] = []
+        self.new_data: dict | None = None
+        self.log: list[dict] = []
+
+    # ---------------------------------------------------------- logging
+    def emit(self, event: str, **fields: Any) -> None:
+        rec = {"stage": self.s["stage"], "event": event, **fields}
+        rec = json.loads(json.dumps(rec, default=_json_default))
+        self.log.append(rec)
+        if self.run_dir is not None:
+            with open(self.run_dir / LOG_NAME, "a") as f:
+                f.write(json.dumps(rec, sort_keys=True) + "\n")
+
+    def say(self, text: str) -> None:
+        if self.verbose:
+            print(f"[hype {self.s['stage']:02d}] {text}", flush=True)
+
+    # --------------------------------------------------------- objects
+    def sources(self) -> list[tuple[str, hi.Perception]]:
+        """BFS order: the primitive actions, then objects in learning order."""
+        return [("actions", hi.primitive_actions())] + [
+            (o["name"], p) for o, p in zip(self.s["objects"], self.perceptions)
+        ]
+
+    @property
+    def data(self) -> dict:
+        return _concat(self.data_chunks)
+
+    def total_frames(self) -> int:
+        return int(sum(self.s["ledger"].values()))
+
+    def charge(self, name: str, frames: int) -> None:
+        self.s["ledger"][name] = int(self.s["ledger"].get(name, 0)) + int(frames)
+
+    # ------------------------------------------------------ checkpoints
+    def _arrays(self) -> dict:
+        arrays = {
+            "objects": {str(i): _dictify(p.params) for i, p in enumerate(self.perceptions)},
+            "levels": {},
+            "candidate": _dictify(self.candidate_params),
+            "hyps": {} if self.hyps is None else {
+                "means": np.asarray(self.hyps.means), "eps": np.asarray(self.hyps.eps), "counts": np.asarray(self.hyps.counts)},
+            "new_data": {} if self.new_data is None else {k: np.asarray(v) for k, v in self.new_data.items()},
+        }
+        for i, lvl in enumerate(self.hier.levels):
+            arrays["levels"][str(i)] = {
+                "params": _dictify(lvl.params),
+                "means": np.asarray(lvl.hypotheses.means),
+                "eps": np.asarray(lvl.hypotheses.eps),
+                "counts": np.asarray(lvl.hypotheses.counts),
+            }
+        return arrays
+
+    def restore(self) -> bool:
+        """Load the last finished stage; False when there is none."""
+        root = self.run_dir / "stages"
+        dirs = sorted(p for p in root.glob("[0-9][0-9]_*") if p.is_dir()) if root.exists() else []
+        if not dirs:
+            return False
+        last = dirs[-1]
+        arrays, meta = checkpoint.load(last, expect_metadata={k: self.meta[k] for k in ("config_hash", "env", "key")})
+        self.s = meta["state"]
+        # Objects and levels are rebuilt from their specs and arrays.
+        self.perceptions = [
+            _perception_from(o["perception"], _jaxify(arrays.get("objects", {}).get(str(i), {})))
+            for i, o in enumerate(self.s["objects"])
+        ]
+        h = hi.hierarchy(self.env.num_actions)
+        for i, spec in enumerate(self.s["levels"]):
+            a = arrays["levels"][str(i)]
+            hyps = prop.Hypotheses(
+                means=jnp.asarray(a["means"]), eps=jnp.asarray(a["eps"]), counts=jnp.asarray(a["counts"]),
+                reason=spec["hyp_reason"], diagnostics=tuple(tuple(x) for x in spec["hyp_diag"]),
+            )
+            src = self._object_perception(spec["source"])
+            tar = self._object_perception(spec["target"])
+            policy = _from_spec(spec["policy"])
+            lvl = hi.OptionSet(
+                source=src, target=tar, hypotheses=hyps, params=_restore_params(a["params"], policy, hyps.num),
+                policy=policy, num_actions=spec["num_actions"], **spec["static"],
+            )
+            h = h.add(lvl)
+        self.hier = h
+        cand = arrays.get("candidate", {})
+        self.candidate_params = _jaxify(cand) if self.s["candidate"] is not None else None
+        hy = arrays.get("hyps", {})
+        if self.s["hypotheses"] is not None:
+            self.hyps = prop.Hypotheses(
+                means=jnp.asarray(hy.get("means", np.zeros((0, 2), np.float32))),
+                eps=jnp.asarray(hy.get("eps", np.zeros((0,), np.float32))),
+                counts=jnp.asarray(hy.get("counts", np.zeros((0,), np.int32))),
+                reason=self.s["hypotheses"]["reason"],
+                diagnostics=tuple(tuple(x) for x in self.s["hypotheses"]["diagnostics"]),
+            )
+        self.data_chunks = []
+        for name in self.s["data_stages"]:
+            arr, _ = checkpoint.load(root / name, expect_metadata={k: self.meta[k] for k in ("config_hash", "env", "key")})
+            self.data_chunks.append({k: np.asarray(v) for k, v in arr["new_data"].items()})
+        # The log continues from the position of that stage.
+        lines = []
+        log_path = self.run_dir / LOG_NAME
+        if log_path.exists():
+            lines = log_path.read_text().splitlines()[: self.s["log_lines"]]
+            log_path.write_text("".join(l + "\n" for l in lines))
+        self.log = [json.loads(l) for l in lines]
+        # Later stage directories (if any) belong to the abandoned future.
+        self.say(f"resumed after stage {last.name} ({self.total_frames()} frames so far)")
+        return True
+
+    def _object_perception(self, name: str) -> hi.Perception:
+        if name == "actions":
+            return hi.primitive_actions()
+        for o, p in zip(self.s["objects"], self.perceptions):
+            if o["name"] == name:
+                return p
+        raise checkpoint.CheckpointError(f"checkpoint level refers to unknown object {name!r}")
+
+    # ----------------------------------------------------------- stages
+    def stage_key(self) -> jax.Array:
+        return jax.random.fold_in(self.key, self.s["stage"])
+
+    def finish(self, reason: str, success: bool = False) -> None:
+        self.s["phase"] = "done"
+        self.s["finished"] = True
+        self.s["reason"] = reason
+        self.s["success"] = success
+        self.emit("finished", reason=reason, success=success, frames=self.total_frames())
+        self.say(f"finished: {reason} ({self.total_frames()} frames)")
+
+    def step(self) -> str:
+        """Run one stage; returns its name."""
+        cfg = self.config
+        phase = self.s["phase"]
+        if phase in ("discover", "evaluate", "record") and self.total_frames() >= cfg.frame_budget:
+            self.finish(f"frame budget spent ({self.total_frames()} >= {cfg.frame_budget})")
+            return "budget"
+        return getattr(self, f"_stage_{phase}")()
+
+    def _stage_random(self) -> str:
+        cfg = self.config
+        t0 = time.perf_counter()
+        k_data, k_score = jax.random.split(self.stage_key())
+        data = record(self.env, self.env_params, k_data, cfg.random_frames, self.hier, cfg.hold_mean)
+        self.new_data = data
+        self.data_chunks.append(data)
+        self.charge("random_data", cfg.random_frames)
+        # The random policy's extrinsic score: the curve's first point and the
+        # baseline the termination test is read against.
+        sc = score_options(self.env, self.env_params, k_score, self.hier, cfg.score_envs, cfg.score_steps,
+                           random_policy=True)
+        frames = cfg.score_envs * cfg.score_steps
+        self.charge("score", frames)
+        self.s["curve"].append([self.total_frames(), float(sc.mean())])
+        self.emit("random_data", frames=cfg.random_frames, hold_mean=cfg.hold_mean,
+                  reward_sum=float(data["reward"].sum()), episodes=int(data["done"].sum()),
+                  random_score=float(sc.mean()), score_frames=frames)
+        self.say(f"random data: {cfg.random_frames} frames, random score {sc.mean():.3f} per episode")
+        self.s["phase"] = "discover"
+        self.s["source_ptr"] = 0
+        return self._done_stage("random", t0, cfg.random_frames + frames)
+
+    def _done_stage(self, name: str, t0: float, frames: int) -> str:
+        self.s["stages"].append({"name": name, "frames": int(frames), "wall_s": round(time.perf_counter() - t0, 3)})
+        if self.new_data is not None:
+            self.s["data_stages"].append(f"{self.s['stage']:02d}_{name}")
+        saved_stage = self.s["stage"]
+        # The stored state is the state *after* this stage: restore() reads
+        # state["stage"] as the next stage to run.
+        self.s["stage"] = saved_stage + 1
+        self.s["log_lines"] = len(self.log)
+        if self.run_dir is not None:
+            d = self.run_dir / "stages" / f"{saved_stage:02d}_{name}"
+            if d.exists():
+                shutil.rmtree(d)
+            meta = dict(self.meta, state=self.s, stage_index=saved_stage, stage_name=name)
+            checkpoint.save(d, self._arrays(), json.loads(json.dumps(meta, default=_json_default)))
+        self.new_data = None
+        return name
+
+    def _next_source(self, why: str) -> None:
+        """Move object discovery on to the next source in BFS order."""
+        self.s["source_ptr"] += 1
+        self.s["candidate"] = None
+        self.candidate_params = None
+        self.s["hypotheses"] = None
+        self.hyps = None
+        if self.s["source_ptr"] >= len(self.sources()):
+            self.emit("sources_exhausted", why=why, objects=[o["name"] for o in self.s["objects"]])
+            self.finish("no source yields a new confirmed object (all sources tried after the last addition)")
+        else:
+            self.s["phase"] = "discover"
+
+    def _stage_discover(self) -> str:
+        cfg = self.config
+        t0 = time.perf_counter()
+        src_name, src_p = self.sources()[self.s["source_ptr"]]
+        data = self.data
+        learned = [o["name"] for o in self.s["objects"]]
+        if cfg.perception == "state":
+            res = self._discover_state(src_name, src_p, data)
+        else:
+            res = self._discover_pixels(src_name, src_p, data)
+        found, f1, eps, name = res["found"], res["f1"], res["eps_f1"], res["name"]
+        self.emit("discovery", source=src_name, masked=learned, f1=f1, eps_f1=eps, found=found,
+                  target=name, wall_s=round(time.perf_counter() - t0, 2), **res.get("extra", {}))
+        self.say(f"discovery from {src_name}: F1 {f1:.3f} vs eps_F1 {eps:.3f} -> "
+                 + (f"new object {name}" if found else "no new object (Eq. 4)"))
+        stage = f"discover_{src_name}"
+        if found:
+            self.s["candidate"] = {"source": src_name, "name": name, "f1": f1, "perception": res["spec"]}
+            self.candidate_params = res["params"]
+            self.s["phase"] = "propose"
+        else:
+            self.emit("abandon", source=src_name, why=f"F1 {f1:.3f} <= eps_F1 {eps:.3f} (Eq. 4)")
+            self._next_source("discovery failed")
+        return self._done_stage(stage, t0, 0)
+
+    def _state_objects(self) -> list[int]:
+        dim = int(np.asarray(self.data_chunks[0]["obs"]).shape[1])
+        return list(range(0, dim - 1, 2))
+
+    def _discover_state(self, src_name, src_p, data) -> dict:
+        """Perfect perception: the Eq. (4) test over the state slices not yet learned."""
+        cfg = self.config
+        obs = data["obs"]
+        valid = _valid(data["done"])
+        taken = {o["perception"]["start"] for o in self.s["objects"]}
+        if src_p.kind == "state":
+            taken.add(src_p.start)
+        eps = cfg.eps_f1_state[0 if src_p.abstract else 1]
+        best = {"found": False, "f1": 0.0, "eps_f1": eps, "name": "", "extra": {"candidates": {}}}
+        for start in self._state_objects():
+            if start in taken:
+                continue
+            tar = obs[:, start : start + 2].astype(np.float32)
+            c, e = self._c_e(src_p, data, tar, valid)
+            f1 = float(ia.f1_score(jnp.asarray(c), jnp.asarray(e), 0, jnp.asarray(valid)))
+            best["extra"]["candidates"][f"s{start}"] = round(f1, 4)
+            if f1 > best["f1"]:
+                best.update(f1=f1, name=f"s{start}", spec=_perception_spec(hi.state_slice(start)), params=None)
+        best["found"] = best["f1"] > eps
+        return best
+
+    def _discover_pixels(self, src_name, src_p, data) -> dict:
+        cfg = self.config
+        frames = data["obs"]
+        dconf = cfg.discovery_primitive if src_p.abstract else cfg.discovery_object
+        if src_p.abstract:
+            source = jnp.asarray(data["actions"])
+        else:
+            source = jnp.asarray(object_positions(src_p, frames))
+        masks = tuple(p.extractor for p in self.perceptions)
+        mask_params = {str(i): p.params for i, p in enumerate(self.perceptions)}
+        bg = ex.background_frame(jnp.asarray(frames))
+        mask_pos = None
+        if self.perceptions:
+            mask_pos = jnp.stack([jnp.asarray(object_positions(p, frames)) for p in self.perceptions], axis=1)
+        res = disc.discover(
+            jnp.asarray(frames), source, dconf, self.stage_key(), done=jnp.asarray(data["done"]),
+            mask_positions=mask_pos, mask_size=tuple(cfg.mask_size), background=bg, verbose=False,
+        )
+        name = f"obj{len(self.s['objects']) + 1}"
+        fn = MaskedExtractor(config=dconf.extractor, masks=masks, mask_size=tuple(cfg.mask_size))
+        params = {"net": res.params, "masks": mask_params, "background": bg}
+        return {
+            "found": bool(res.found), "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": name,
+            "spec": _perception_spec(hi.learned(fn, params)), "params": params,
+            "extra": {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)},
+        }
+
+    def _c_e(self, src_p, data, tar, valid):
+        """Changepoints of the target and eligible times of the source, bool[T]."""
+        cfg = self.config
+        c = np.asarray(cp.direction_changes(jnp.asarray(tar), cfg.direction_threshold))
+        # A changepoint needs frames t-1, t, t+1 in one episode.
+        v = valid.copy()
+        c = c & v & np.concatenate([[False], v[:-1]]) & np.concatenate([v[1:], [False]])
+        if src_p.abstract:
+            e = np.asarray(ia.action_eligible(jnp.asarray(data["actions"])))
+        else:
+            src = object_positions(src_p, data["obs"]) if src_p.kind != "state" else data["obs"][:, src_p.start:src_p.start + 2]
+            e = np.asarray(ia.proximity_eligible(jnp.asarray(src, jnp.float32), jnp.asarray(tar), cfg.eps_prox))
+        return c.astype(bool), (e & valid).astype(bool)
+
+    def _candidate_perception(self) -> hi.Perception:
+        return _perception_from(self.s["candidate"]["perception"], self.candidate_params)
+
+    def _stage_propose(self) -> str:
+        cfg = self.config
+        t0 = time.perf_counter()
+        cand = self.s["candidate"]
+        src_name, src_p = self.sources()[self.s["source_ptr"]]
+        tar_p = self._candidate_perception()
+        data = self.data
+        valid = _valid(data["done"])
+        tar = object_positions(tar_p, data["obs"]) if tar_p.kind != "state" else data["obs"][:, tar_p.start:tar_p.start + 2].astype(np.float32)
+        c, e = self._c_e(src_p, data, tar, valid)
+        # Displacements across a reset are not motions: transition t needs valid t+1.
+        e = e & np.concatenate([valid[1:], [False]])
+        # Nor are jumps longer than the discovery loss's hinge (a respawned
+        # ball, a vision failure): Sec. III.B's "spurious changepoints".
+        step = np.linalg.norm(np.diff(tar, axis=0, append=tar[-1:]), axis=-1)
+        jump_max = (cfg.discovery_primitive if src_p.abstract else cfg.discovery_object).jump_max
+        e = e & (step <= jump_max)
+        seed = int(jax.random.randint(self.stage_key(), (), 0, 2**31 - 1))
+        hyps = prop.propose(None, tar, c, e, cfg.proposal, seed)
+        self.hyps = hyps
+        self.s["hypotheses"] = {"reason": hyps.reason, "diagnostics": [list(x) for x in hyps.diagnostics]}
+        self.emit("proposal", source=src_name, target=cand["name"], num=hyps.num,
+                  means=np.asarray(hyps.means).round(3).tolist(), eps=np.asarray(hyps.eps).round(3).tolist(),
+                  counts=np.asarray(hyps.counts).tolist(), reason=hyps.reason, diagnostics=dict(hyps.diagnostics))
+        self.say(f"proposal {src_name} -> {cand['name']}: {hyps.num} hypotheses "
+                 + (str(np.asarray(hyps.means).round(2).tolist()) if hyps.num else f"({hyps.reason})"))
+        if hyps.num == 0:
+            self.emit("abandon", source=src_name, target=cand["name"], why=f"no hypotheses: {hyps.reason}")
+            self._next_source("no hypotheses")
+        else:
+            self.s["phase"] = "evaluate"
+        return self._done_stage(f"propose_{cand['name']}", t0, 0)
+
+    def _sub_hierarchy(self, src_name: str) -> hi.Hierarchy:
+        """The levels an option set over ``src_name`` acts through: all levels
+        up to (and including) the one that controls the source."""
+        if src_name == "actions":
+            return hi.hierarchy(self.env.num_actions)
+        for i, spec in enumerate(self.s["levels"]):
+            if spec["target"] == src_name:
+                return hi.hierarchy(self.env.num_actions, tuple(self.hier.levels[: i + 1]))
+        return None
+
+    def _stage_evaluate(self) -> str:
+        cfg = self.config
+        t0 = time.perf_counter()
+        cand = self.s["candidate"]
+        src_name, src_p = self.sources()[self.s["source_ptr"]]
+        name = f"evaluate_{cand['name']}"
+        sub = self._sub_hierarchy(src_name)
+        if sub is None:
+            self.emit("abandon", source=src_name, target=cand["name"],
+                      why=f"no option set controls {src_name}, so its options cannot be actions")
+            self._next_source("source not controlled")
+            return self._done_stage(name, t0, 0)
+        level = sub.depth + 1
+        if level != self.hier.depth + 1:
+            # Checked before training: the hierarchy is a chain (hierarchy.py),
+            # so such a set could not be added even if confirmed.
+            self.emit("abandon", source=src_name, target=cand["name"],
+                      why=f"the hierarchy is a chain of depth {self.hier.depth}: an option set over {src_name} "
+                          f"(level {level}) cannot join it; not evaluated")
+            self.say(f"skip evaluation {src_name} -> {cand['name']}: level {level} cannot join the chain")
+            self._next_source("not addable to the chain")
+            return self._done_stage(name, t0, 0)
+        self.s["iterations"] += 1
+        ev = _evaluation()
+        econf = cfg.evaluation_for(level)
+        tar_p = self._candidate_perception()
+        out = ev.learn_option_set(self.stage_key(), self.env, self.env_params, sub, src_p, tar_p, self.hyps, econf)
+        frames = int(out.frames)
+        self.charge(name, frames)
+        causal = out.causal
+        confirmed = bool(np.asarray(causal.confirmed))
+        self.emit("evaluation", source=src_name, target=cand["name"], level=level, frames=frames,
+                  learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
+                  diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(),
+                  confirmed=confirmed, wall_s=round(time.perf_counter() - t0, 2))
+        self.say(f"evaluation {src_name} -> {cand['name']}: diff {np.asarray(causal.diff).round(3).tolist()} "
+                 f"-> {'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")
+        score_frames = 0
+        if not confirmed:
+            self.emit("abandon", source=src_name, target=cand["name"], why="causal test failed (Eq. 8)")
+            self._next_source("causal test failed")
+        else:
+            oset = dataclasses.replace(out.option_set, name=cand["name"])
+            self.hier = self.hier.add(oset)
+            self.perceptions.append(tar_p)
+            self.s["objects"].append({"name": cand["name"], "source": src_name, "level": level,
+                                      "f1": cand["f1"], "perception": cand["perception"]})
+            self.s["levels"].append({
+                "name": cand["name"], "source": src_name, "target": cand["name"], "num_actions": oset.num_actions,
+                "policy": _to_spec(oset.policy),
+                "static": {"duration": oset.duration, "interrupt": oset.interrupt, "pos_scale": oset.pos_scale,
+                           "vel_scale": oset.vel_scale, "name": oset.name},
+                "hyp_reason": oset.hypotheses.reason,
+                "hyp_diag": [list(x) for x in oset.hypotheses.diagnostics],
+            })
+            # Does an option of the new top level earn high extrinsic reward?
+            sc = score_options(self.env, self.env_params, jax.random.fold_in(self.stage_key(), 1), self.hier,
+                               cfg.score_envs, cfg.score_steps)
+            score_frames = self.hier.num_top * cfg.score_envs * cfg.score_steps
+            self.charge("score", score_frames)
+            best = float(sc.max())
+            self.s["curve"].append([self.total_frames(), best])
+            self.emit("added", object=cand["name"], level=level, num_options=oset.num_options,
+                      extrinsic_per_option=sc.round(4).tolist(), best=best, threshold=cfg.reward_threshold,
+                      score_frames=score_frames)
+            self.say(f"added level {level} ({cand['name']}, {oset.num_options} options); extrinsic score "
+                     f"per option {sc.round(2).tolist()} vs threshold {cfg.reward_threshold}")
+            self.s["candidate"] = None
+            self.candidate_params = None
+            self.s["hypotheses"] = None
+            self.hyps = None
+            if cfg.perception == "state" and len(self.s["objects"]) >= 2:
+                self._reward_hypothesis()
+            if best >= cfg.reward_threshold:
+                self.finish(f"option of {cand['name']} earns extrinsic {best:.3f} >= {cfg.reward_threshold}", True)
+            else:
+                self.s["phase"] = "record"
+        if self.s["phase"] != "done" and self.s["iterations"] >= cfg.max_iterations:
+            self.finish(f"iteration limit ({cfg.max_iterations} evaluations) reached")
+        return self._done_stage(name, t0, frames + score_frames)
+
+    def _reward_hypothesis(self) -> None:
+        """Sec. IV.A: does proximity of the newest object and another object
+        correlate with extrinsic-reward changepoints? Logged as a decision;
+        learning a reward option set needs a located target, which
+        ``evaluation.learn_option_set`` requires, so the loop's termination is
+        read from the extrinsic score of the learned options instead."""
+        data = self.data
+        newest = self.perceptions[-1]
+        a = data["obs"][:, newest.start:newest.start + 2] if newest.kind == "state" else object_positions(newest, data["obs"])
+        for start in self._state_objects():
+            if newest.kind == "state" and start == newest.start:
+                continue
+            b = data["obs"][:, start:start + 2]
+            h = prop.propose_reward(a, b, data["reward"], self.config.reward_proposal, data["done"])
+            self.emit("reward_proposal", a=self.s["objects"][-1]["name"], b=f"s{start}", num=h.num,
+                      reason=h.reason, diagnostics=dict(h.diagnostics))
+
+    def _stage_record(self) -> str:
+        cfg = self.config
+        t0 = time.perf_counter()
+        data = record(self.env, self.env_params, self.stage_key(), cfg.record_frames, self.hier, cfg.hold_mean)
+        self.new_data = data
+        self.data_chunks.append(data)
+        self.charge("record", cfg.record_frames)
+        self.emit("record", frames=cfg.record_frames, level=self.hier.depth, reward_sum=float(data["reward"].sum()),
+                  total_data=int(sum(len(c["actions"]) for c in self.data_chunks)))
+        self.say(f"recorded {cfg.record_frames} frames with the level-{self.hier.depth} options")
+        # Alg. 1 / Sec. III.D: discovery restarts from the primitive actions.
+        self.s["source_ptr"] = 0
+        self.s["phase"] = "discover"
+        return self._done_stage("record", t0, cfg.record_frames)
+
+    def result(self) -> HyPEResult:
+        curve = self.s["curve"]
+        return HyPEResult(
+            hierarchy=self.hier,
+            objects=[dict(o, perception=p) for o, p in zip(self.s["objects"], self.perceptions)],
+            log=list(self.log),
+            frames=self.total_frames(),
+            ledger=dict(self.s["ledger"]),
+            stages=list(self.s["stages"]),
+            curve=[list(c) for c in curve],
+            score=float(curve[-1][1]) if curve else float("nan"),
+            finished=bool(self.s["finished"]),
+            success=bool(self.s["success"]),
+            reason=self.s["reason"],
+            data=self.data if self.data_chunks else {},
+        )
+
+
+def _restore_params(arrays: dict, policy: nn.Module, num_options: int) -> Any:
+    """Level params from their nested-dict checkpoint form, checked against a
+    fresh init of the policy (same paths and shapes)."""
+    like = policy.init(jax.random.PRNGKey(0), jnp.zeros((num_options + 2 * NUM_FEATURES,), jnp.float32))
+    flat_like = {"/".join(checkpoint._key_str(k) for k in p): v for p, v in jax.tree_util.tree_flatten_with_path(like)[0]}
+    flat_got = {"/".join(checkpoint._key_str(k) for k in p): v for p, v in jax.tree_util.tree_flatten_with_path(arrays)[0]}
+    if set(flat_like) != set(flat_got) or any(np.shape(flat_like[k]) != np.shape(flat_got[k]) for k in flat_like):
+        raise checkpoint.CheckpointError("a level's policy parameters do not match its policy network")
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
+    names = ["/".join(checkpoint._key_str(k) for k in p) for p, _ in leaves]
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(flat_got[n]) for n in names])
+
+
+def _valid(done: np.ndarray) -> np.ndarray:
+    """bool[T]: False on the first frame after a reset."""
+    v = np.ones(done.shape, bool)
+    v[1:] &= ~np.asarray(done, bool)[:-1]
+    return v
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.ndarray, jax.Array)):
+        return np.asarray(o).tolist()
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    return str(o)
+
+
+def run(
+    env_name_or_env: str | Environment,
+    config: HyPEConfig,
+    key: jax.Array,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    verbose: bool = True,
+) -> HyPEResult:
+    """Run (or resume) the HyPE loop.
+
+    Args:
+        env_name_or_env: an ``envs.make`` name or an env object (its default
+            params, with ``config.env_overrides`` applied).
+        config: :class:`HyPEConfig`.
+        key: base PRNG key; stage i uses ``fold_in(key, i)``.
+        run_dir: where stages, ``metrics.jsonl`` and the final hierarchy go
+            (None: nothing is written, no resume).
+        resume: continue after the last finished stage in ``run_dir``
+            (refused with CheckpointError when it was written by another
+            config, env or key). Without it an existing run is overwritten.
+        verbose: a progress line per stage.
+
+    Returns:
+        :class:`HyPEResult`.
+    """
+    if not isinstance(config, HyPEConfig):
+        raise TypeError(f"config must be a HyPEConfig, got {type(config).__name__}")
+    if isinstance(env_name_or_env, str):
+        env, env_params = make(env_name_or_env, **dict(config.env_overrides))
+    elif isinstance(env_name_or_env, Environment):
+        env = env_name_or_env
+        env_params = env.default_params
+        if config.env_overrides:
+            env_params = env_params.replace(**dict(config.env_overrides))
+    else:
+        raise TypeError(f"env_name_or_env must be an env name or an envs.core.Environment, got {type(env_name_or_env).__name__}")
+    want_kind = "state" if config.perception == "state" else "pixels"
+    if env.obs_kind != want_kind:
+        raise ValueError(f"perception {config.perception!r} needs an env with {want_kind} observations; {env!r} has {env.obs_kind!r}")
+    key = jnp.asarray(key)
+    loop = _Loop(env, env_params, config, key, run_dir, verbose)
+    if loop.run_dir is not None:
+        loop.run_dir.mkdir(parents=True, exist_ok=True)
+        if resume:
+            if not loop.restore():
+                loop.say("nothing to resume: starting afresh")
+                _clear(loop.run_dir)
+        else:
+            _clear(loop.run_dir)
+    elif resume:
+        raise ValueError("resume=True needs a run_dir")
+    if not loop.s["finished"] and loop.s["stage"] == 0:
+        loop.emit("start", config_hash=loop.meta["config_hash"], env=loop.meta["env"], perception=config.perception)
+    ran = 0
+    while not loop.s["finished"]:
+        if config.max_stages is not None and ran >= config.max_stages:
+            loop.say(f"stopped after {ran} stages (max_stages); resume to continue")
+            break
+        loop.step()
+        ran += 1
+    result = loop.result()
+    if loop.run_dir is not None:
+        # A snapshot of H after this call (also when stopped by max_stages).
+        _save_final(loop)
+    return result
+
+
+def _clear(run_dir: Path) -> None:
+    if (run_dir / "stages").exists():
+        shutil.rmtree(run_dir / "stages")
+    if (run_dir / LOG_NAME).exists():
+        (run_dir / LOG_NAME).unlink()
+
+
+def _save_final(loop: _Loop) -> None:
+    """The learned hierarchy (and objects' extractors) under run_dir/hierarchy."""
+    d = loop.run_dir / "hierarchy"
+    if d.exists():
+        shutil.rmtree(d)
+    meta = dict(loop.meta, state=loop.s, stage_index=loop.s["stage"], stage_name="final")
+    arrays = loop._arrays()
+    arrays["new_data"] = {}
+    checkpoint.save(d, arrays, json.loads(json.dumps(meta, default=_json_default)))

@@ -1,0 +1,81 @@
+"""End-to-end runs of the experiment entry points and their artifacts.
+
+The fast tests run the ``--quick`` presets stopped after a few stages
+(``--max-stages``), which exercises every artifact writer on a partial
+hierarchy; the slow ones run the ``--quick`` presets to the end.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from experiments import breakout, pusher
+
+SCHEMA = {"method": str, "env": str, "seed": int, "frames": int, "score": float, "score_metric": str, "curve": list}
+
+
+def check_artifacts(out, env_key: str, metric: str) -> dict:
+    # Metrics log: JSON lines, with the loop's decisions.
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    recs = [json.loads(l) for l in lines]
+    assert recs and all("event" in r and "stage" in r for r in recs)
+    assert recs[0]["event"] == "start"
+    # Hierarchy checkpoint and per-stage checkpoints.
+    assert (out / "hierarchy" / "manifest.json").exists() and (out / "hierarchy" / "arrays.npz").exists()
+    assert any((out / "stages").iterdir())
+    # Images open and have content.
+    for name, fmt in (("learning_curve.png", "PNG"), ("objects.png", "PNG"), ("policy.gif", "GIF")):
+        with Image.open(out / name) as im:
+            assert im.format == fmt and im.size[0] > 50 and im.size[1] > 50
+            if fmt == "GIF":
+                assert getattr(im, "n_frames", 1) > 1
+    # Results: the shared schema.
+    res = json.loads((out / "results.json").read_text())
+    for k, t in SCHEMA.items():
+        assert isinstance(res[k], t), (k, res[k])
+    assert res["env"] == env_key and res["score_metric"] == metric and res["method"].startswith("HyPE")
+    assert res["frames"] > 0 and np.isfinite(res["score"])
+    assert all(len(p) == 2 and p[0] <= res["frames"] for p in res["curve"])
+    assert sum(s["frames"] for s in res["stages"]) == res["frames"]
+    table = (out / "results.md").read_text()
+    assert table.startswith("# HyPE") and "| method |" in table and "ledger" in table
+    return res
+
+
+def test_breakout_quick_partial(tmp_path):
+    out = tmp_path / "bo"
+    res = breakout.main(["--quick", "--out", str(out), "--max-stages", "2", "--test-games", "2", "--quiet"])
+    assert [s["name"] for s in res["stages"]] == ["random", "discover_actions"]
+    check_artifacts(out, "breakout", breakout.SCORE_METRIC)
+    # The discovered object is graded against ground truth after the loop.
+    if "obj1" in (out / "results.md").read_text():
+        assert "Evaluation against ground truth" in (out / "results.md").read_text()
+
+
+def test_pusher_quick_partial_and_resume(tmp_path):
+    out = tmp_path / "pu"
+    res = pusher.main(["--quick", "--out", str(out), "--max-stages", "1", "--test-games", "4", "--quiet"])
+    assert [s["name"] for s in res["stages"]] == ["random"]
+    res2 = pusher.main(["--quick", "--out", str(out), "--max-stages", "2", "--test-games", "4", "--quiet", "--resume"])
+    assert [s["name"] for s in res2["stages"]][:3] == ["random", "discover_actions", "propose_s0"]
+    check_artifacts(out, "pusher", pusher.SCORE_METRIC)
+
+
+def test_cli_rejects_bad_perception(tmp_path):
+    with pytest.raises(SystemExit):
+        pusher.main(["--quick", "--out", str(tmp_path), "--perception", "sonar"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mod,env_key", [(breakout, "breakout"), (pusher, "pusher")])
+def test_quick_preset_to_the_end(tmp_path, mod, env_key):
+    out = tmp_path / env_key
+    res = mod.main(["--quick", "--out", str(out), "--quiet"])
+    check_artifacts(out, env_key, mod.SCORE_METRIC)
+    recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert recs[-1]["event"] == "finished"
+    assert res["frames"] <= 2 * 80_000

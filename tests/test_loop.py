@@ -1,0 +1,219 @@
+"""The automatic HyPE loop: resumption, checkpoint refusal, no ground truth.
+
+Budgets are tiny (the pusher with perfect perception, a few hundred PPO steps)
+and ``eps_causal`` is set so that the causal test passes: these tests check
+the orchestration (stages, keys, checkpoints, the ledger and the log), not
+learning, which tests/test_evaluation.py and the experiments cover.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from hypejax import checkpoint, loop
+from hypejax import discovery as disc
+from hypejax import evaluation as ev
+
+
+def tiny_pusher(**kw) -> loop.HyPEConfig:
+    base = ev.EvaluationConfig()
+    e = dataclasses.replace(
+        base,
+        ppo=dataclasses.replace(base.ppo, num_envs=2, num_steps=32, total_timesteps=128, update_epochs=1, num_minibatches=1),
+        eval_envs=2, eval_steps=16, embed_dim=16,
+        # Always confirmed, so that a level is added and its params compared.
+        eps_causal=-1.0,
+    )
+    cfg = loop.HyPEConfig(
+        env_name="Pusher", perception="state", random_frames=400, hold_mean=3.0, record_frames=200,
+        eps_f1_state=(0.2, 0.02), eps_prox=8.0,
+        proposal=dataclasses.replace(loop.prop.ProposalConfig(), min_count=5),
+        evaluation=(e,), reward_threshold=2.0, score_envs=2, score_steps=32,
+        frame_budget=50_000, max_iterations=2,
+    )
+    return dataclasses.replace(cfg, **kw)
+
+
+def decisions(log):
+    """The log without timings."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in log]
+
+
+def level_params(result):
+    return [jax.tree.map(np.asarray, l.params) for l in result.hierarchy.levels]
+
+
+def assert_trees_equal(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(x, y)
+
+
+def _forbid_true_positions(monkeypatch, env):
+    def boom(self, state):
+        raise AssertionError("the HyPE loop read ground truth (true_positions)")
+
+    # Compiled programs cached from other tests would not be traced again.
+    jax.clear_caches()
+    monkeypatch.setattr(type(env), "true_positions", boom)
+
+
+def _run_forbidding_ground_truth(d, cfg, seed):
+    env, _ = envs.make("Pusher")
+    with pytest.MonkeyPatch.context() as mp:
+        _forbid_true_positions(mp, env)
+        return loop.run(env, cfg, jax.random.PRNGKey(seed), run_dir=d, verbose=False)
+
+
+@pytest.fixture(scope="module")
+def short(tmp_path_factory):
+    """Three stages (random data, Eq. 4 test, proposal) of the pusher loop,
+    with ground truth forbidden: the loop never calls ``true_positions``."""
+    d = tmp_path_factory.mktemp("short")
+    return d, _run_forbidding_ground_truth(d, tiny_pusher(max_stages=3), 3)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """Five stages, through an evaluation that adds a level (slow: PPO compiles)."""
+    d = tmp_path_factory.mktemp("full")
+    return d, _run_forbidding_ground_truth(d, tiny_pusher(max_stages=5), 3)
+
+
+def test_short_run_decisions_and_log(short):
+    d, r = short
+    assert [s["name"] for s in r.stages] == ["random", "discover_actions", "propose_s0"]
+    assert not r.finished and r.hierarchy.depth == 0
+    assert r.frames == sum(s["frames"] for s in r.stages) == sum(r.ledger.values()) > 0
+    lines = [json.loads(l) for l in (d / loop.LOG_NAME).read_text().splitlines()]
+    assert decisions(lines) == decisions(r.log)
+    rec = [x for x in lines if x["event"] == "discovery"][0]
+    # Perfect perception: the gripper slice s0 correlates with the actions.
+    assert rec["source"] == "actions" and rec["target"] == "s0" and rec["f1"] > rec["eps_f1"]
+    prop_rec = [x for x in lines if x["event"] == "proposal"][0]
+    assert prop_rec["num"] >= 1 and len(prop_rec["means"]) == prop_rec["num"]
+
+
+def test_resume_after_first_stage_equals_uninterrupted_short(tmp_path, short):
+    _, full = short
+    cfg = tiny_pusher()
+    r1 = loop.run("Pusher", dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(3), run_dir=tmp_path, verbose=False)
+    assert not r1.finished and [s["name"] for s in r1.stages] == ["random"]
+    r2 = loop.run("Pusher", dataclasses.replace(cfg, max_stages=2), jax.random.PRNGKey(3), run_dir=tmp_path,
+                  resume=True, verbose=False)
+    assert [s["name"] for s in r2.stages] == [s["name"] for s in full.stages]
+    assert decisions(r2.log) == decisions(full.log)
+    assert r2.ledger == full.ledger
+    for k in full.data:
+        np.testing.assert_array_equal(r2.data[k], full.data[k])
+
+
+@pytest.mark.slow
+def test_uninterrupted_run_adds_a_level_and_accounts_frames(uninterrupted):
+    d, r = uninterrupted
+    names = [s["name"] for s in r.stages]
+    assert names[:5] == ["random", "discover_actions", "propose_s0", "evaluate_s0", "record"]
+    assert r.hierarchy.depth == 1 and r.objects[0]["name"] == "s0"  # the gripper slice
+    # The ledger is the sum of the stages' frames, and evaluation's own count.
+    assert r.frames == sum(s["frames"] for s in r.stages) == sum(r.ledger.values())
+    ev_rec = [x for x in r.log if x["event"] == "evaluation"][0]
+    assert r.ledger["evaluate_s0"] == ev_rec["frames"] > 0
+    lines = [json.loads(l) for l in (d / loop.LOG_NAME).read_text().splitlines()]
+    assert decisions(lines) == decisions(r.log)
+    assert {"discovery", "proposal", "evaluation", "added", "record"} <= {x["event"] for x in lines}
+
+
+@pytest.mark.slow
+def test_resume_after_first_stage_equals_uninterrupted(tmp_path, uninterrupted):
+    _, full = uninterrupted
+    cfg = tiny_pusher()
+    loop.run("Pusher", dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(3), run_dir=tmp_path, verbose=False)
+    r2 = loop.run("Pusher", dataclasses.replace(cfg, max_stages=4), jax.random.PRNGKey(3), run_dir=tmp_path,
+                  resume=True, verbose=False)
+    assert [s["name"] for s in r2.stages] == [s["name"] for s in full.stages]
+    assert_trees_equal(level_params(r2), level_params(full))
+    assert decisions(r2.log) == decisions(full.log)
+    assert r2.ledger == full.ledger
+    for k in full.data:
+        np.testing.assert_array_equal(r2.data[k], full.data[k])
+    lines = [json.loads(l) for l in (tmp_path / loop.LOG_NAME).read_text().splitlines()]
+    assert decisions(lines) == decisions(full.log)
+    # Resuming the finished snapshot rebuilds the same hierarchy from disk.
+    r3 = loop.run("Pusher", dataclasses.replace(cfg, max_stages=0), jax.random.PRNGKey(3), run_dir=tmp_path,
+                  resume=True, verbose=False)
+    assert_trees_equal(level_params(r3), level_params(full))
+
+
+def test_resume_with_other_seed_or_config_is_refused(short):
+    d, _ = short
+    with pytest.raises(checkpoint.CheckpointError, match="key"):
+        loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(4), run_dir=d, resume=True, verbose=False)
+    with pytest.raises(checkpoint.CheckpointError, match="config_hash"):
+        loop.run("Pusher", tiny_pusher(max_stages=1, random_frames=500), jax.random.PRNGKey(3), run_dir=d,
+                 resume=True, verbose=False)
+
+
+def test_corrupted_checkpoint_is_refused(short, tmp_path):
+    import shutil
+
+    d, _ = short
+    shutil.copytree(d, tmp_path / "run")
+    last = sorted((tmp_path / "run" / "stages").iterdir())[-1]
+    raw = bytearray((last / "arrays.npz").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (last / "arrays.npz").write_bytes(bytes(raw))
+    with pytest.raises(checkpoint.CheckpointError, match="corrupted"):
+        loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=tmp_path / "run",
+                 resume=True, verbose=False)
+
+
+def test_config_hash_ignores_max_stages_only():
+    a = tiny_pusher()
+    assert loop.config_hash(a) == loop.config_hash(dataclasses.replace(a, max_stages=3))
+    assert loop.config_hash(a) != loop.config_hash(dataclasses.replace(a, random_frames=401))
+
+
+def test_bad_input_is_rejected():
+    with pytest.raises(ValueError, match="perception"):
+        loop.HyPEConfig(perception="lidar")
+    with pytest.raises(ValueError, match="random_frames"):
+        loop.HyPEConfig(random_frames=0)
+    with pytest.raises(ValueError, match="pixels"):
+        # Pixel perception on a state env.
+        loop.run("Pusher", tiny_pusher(perception="pixels"), jax.random.PRNGKey(0), verbose=False)
+    with pytest.raises(TypeError, match="HyPEConfig"):
+        loop.run("Pusher", {"random_frames": 10}, jax.random.PRNGKey(0), verbose=False)
+    with pytest.raises(ValueError, match="run_dir"):
+        loop.run("Pusher", tiny_pusher(), jax.random.PRNGKey(0), resume=True, verbose=False)
+
+
+def test_pixel_loop_never_reads_ground_truth(monkeypatch, tmp_path):
+    """Breakout from pixels: random data, paddle discovery from the actions
+    (a tiny search), proposal; objects come only from the learned extractor."""
+    env, _ = envs.make("Breakout")
+    _forbid_true_positions(monkeypatch, env)
+    search = dataclasses.replace(disc.PADDLE_SEARCH, population=8, generations=3, restarts=0, window=32, num_windows=4)
+    cfg = loop.HyPEConfig(
+        env_name="Breakout", perception="pixels", random_frames=300, discovery_primitive=search,
+        score_envs=1, score_steps=16, max_stages=3,
+    )
+    r = loop.run(env, cfg, jax.random.PRNGKey(0), run_dir=tmp_path, verbose=False)
+    assert [s["name"] for s in r.stages][:2] == ["random", "discover_actions"]
+    rec = [x for x in r.log if x["event"] == "discovery"][0]
+    assert rec["source"] == "actions" and 0.0 <= rec["f1"] <= 1.0
+    assert all(np.isfinite(p[1]) for p in r.curve)
+    # Resuming after the discovery stage rebuilds the learned extractor (and
+    # its masking) from the checkpoint: the proposal is the same.
+    d2 = tmp_path / "resumed"
+    loop.run(env, dataclasses.replace(cfg, max_stages=2), jax.random.PRNGKey(0), run_dir=d2, verbose=False)
+    r2 = loop.run(env, dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(0), run_dir=d2, resume=True,
+                  verbose=False)
+    assert decisions(r2.log) == decisions(r.log)
