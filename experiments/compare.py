@@ -1,0 +1,235 @@
+"""Our results next to the paper's Tables I and II: ``python -m experiments.compare [--runs DIR ...] [--out FILE]``.
+
+Reads every ``results.json`` under the given run directories (recursively;
+default ``runs/``). Schema (shared by experiments/baselines.py and the HyPE
+loop; one file per run directory)::
+
+    {"method": str,        # "HyPE", "PPO-pixels", "PPO-state", "Base-CMAES", "Random", ...
+     "env": "breakout" | "pusher",
+     "seed": int,
+     "frames": int,        # all env frames used for learning
+     "score": float,       # final test score: Breakout blocks per 5-ball game,
+                           # Pusher success rate in [0, 1]
+     "score_metric": str,
+     "curve": [[frames, score], ...],   # train-time learning curve, frames non-decreasing
+     "stages": [{"name": str, "frames": int, "wall_s": float}, ...]}   # optional
+
+Table II (Breakout): frames to reach the paper's 244 blocks per game. Ours is
+computed from each run's curve: the frames of the first curve point with
+score >= 244 (no interpolation); over several runs, the median of the runs
+that reached it, with "k/n reached" when not all did; "not reached" shows the
+most frames any run used and the best curve score. The final test score
+(mean +- std over runs) is shown next to it, since a curve is a train-time
+measure (the paper's 244 is a test score).
+
+Table I (Pusher): steps of each HyPE stage, matched by stage name (a stage
+whose name contains "random", "gripper", "block" or "reward"; mean over
+runs), and the success rate; baselines are listed with their success rate and
+frames. Rows without data say "not run".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from experiments.baselines import validate_results
+
+__all__ = [
+    "BREAKOUT_TARGET",
+    "PAPER_BREAKOUT",
+    "PAPER_PUSHER",
+    "load_results",
+    "frames_to_reach",
+    "breakout_table",
+    "pusher_table",
+    "compare",
+]
+
+BREAKOUT_TARGET = 244.0
+
+# (row, our method names counted in the row, paper frames to reach 244)
+PAPER_BREAKOUT: list[tuple[str, tuple[str, ...], str]] = [
+    ("Base", ("Base-CMAES",), "52,000"),
+    ("HyPE", ("HyPE",), "55,500"),
+    ("Rainbow", ("Rainbow",), "~1,000,000"),
+    ("A2C & PPO", ("A2C", "PPO-pixels"), ">1,500,000"),
+]
+
+# (HyPE stage, paper steps)
+PAPER_PUSHER: list[tuple[str, str]] = [
+    ("Random", "2,000"),
+    ("Gripper", "2,000"),
+    ("Block", "1,500,000"),
+    ("Reward", "1,000,000"),
+]
+PAPER_PUSHER_SUCCESS = "90-95%"
+NOT_RUN = "not run"
+
+
+def load_results(dirs: Iterable[Path | str]) -> tuple[list[dict], list[str]]:
+    """All valid ``results.json`` under ``dirs`` (recursively, sorted by path).
+
+    Returns ``(results, problems)``: problems are ``"path: why"`` strings for
+    files that are not valid results (they are skipped, not fatal).
+    """
+    results, problems = [], []
+    for d in dirs:
+        d = Path(d)
+        if not d.exists():
+            problems.append(f"{d}: no such directory")
+            continue
+        paths = [d] if d.is_file() else sorted(d.rglob("results.json"))
+        for p in paths:
+            try:
+                res = validate_results(json.loads(p.read_text()))
+            except (ValueError, OSError) as err:  # JSONDecodeError is a ValueError
+                problems.append(f"{p}: {err}")
+                continue
+            res = dict(res, _path=str(p))
+            results.append(res)
+    return results, problems
+
+
+def frames_to_reach(curve: Sequence[Sequence[float]], target: float) -> int | None:
+    """Frames of the first curve point with score >= ``target``, or None."""
+    for frames, score in curve:
+        if score is not None and np.isfinite(score) and score >= target:
+            return int(frames)
+    return None
+
+
+def _int(x: float) -> str:
+    return f"{int(round(x)):,}"
+
+
+def _score(vals: list[float], pct: bool = False) -> str:
+    a = np.asarray(vals, float)
+    if pct:
+        a = 100 * a
+    unit = "%" if pct else ""
+    if len(a) == 1:
+        return f"{a[0]:.1f}{unit}"
+    return f"{a.mean():.1f}{unit} +- {a.std():.1f} (n={len(a)})"
+
+
+def _reach(runs: list[dict], target: float) -> str:
+    hits = [frames_to_reach(r["curve"], target) for r in runs]
+    ok = [h for h in hits if h is not None]
+    if not ok:
+        best = max((s for r in runs for _, s in r["curve"] if s is not None and np.isfinite(s)),
+                   default=float("nan"))
+        most = max(r["frames"] for r in runs)
+        return f"not reached in {_int(most)} (best {best:.1f})"
+    med = _int(float(np.median(ok)))
+    return med if len(ok) == len(runs) else f"{med} ({len(ok)}/{len(runs)} reached)"
+
+
+def _by_method(results: list[dict], env: str) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for r in results:
+        if r["env"] == env:
+            out.setdefault(r["method"], []).append(r)
+    return out
+
+
+def breakout_table(results: list[dict], target: float = BREAKOUT_TARGET) -> str:
+    """Markdown Table II with our columns (see the module doc)."""
+    by = _by_method(results, "breakout")
+    lines = [
+        f"Table II (Breakout): frames to reach {target:g} blocks per 5-ball game",
+        "",
+        "| method | paper | ours: frames to reach | ours: final test score | ours: frames used | ours: methods |",
+        "|---|---|---|---|---|---|",
+    ]
+    used = set()
+    rows = [(label, methods, paper) for label, methods, paper in PAPER_BREAKOUT]
+    rows += [(m, (m,), "-") for m in sorted(by) if not any(m in ms for _, ms, _ in PAPER_BREAKOUT)]
+    for label, methods, paper in rows:
+        runs = [r for m in methods for r in by.get(m, [])]
+        used.update(methods)
+        if not runs:
+            lines.append(f"| {label} | {paper} | {NOT_RUN} | {NOT_RUN} | - | - |")
+            continue
+        names = ", ".join(sorted({r["method"] for r in runs}))
+        frames = _int(float(np.mean([r["frames"] for r in runs])))
+        lines.append(
+            f"| {label} | {paper} | {_reach(runs, target)} | "
+            f"{_score([r['score'] for r in runs])} | {frames} | {names} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _stage_frames(runs: list[dict], stage: str) -> str:
+    vals = []
+    for r in runs:
+        for st in r.get("stages") or []:
+            if stage.lower() in str(st["name"]).lower():
+                vals.append(float(st["frames"]))
+                break
+    if not vals:
+        return NOT_RUN
+    s = _int(float(np.mean(vals)))
+    return s if len(vals) == 1 else f"{s} (mean of {len(vals)})"
+
+
+def pusher_table(results: list[dict]) -> str:
+    """Markdown Table I with our columns (see the module doc)."""
+    by = _by_method(results, "pusher")
+    hype = by.get("HyPE", [])
+    lines = [
+        "Table I (Pusher): env steps of each HyPE iteration, and success rate",
+        "",
+        "| row | paper | ours |",
+        "|---|---|---|",
+    ]
+    for stage, paper in PAPER_PUSHER:
+        lines.append(f"| HyPE {stage} steps | {paper} | {_stage_frames(hype, stage)} |")
+    ours = _score([r["score"] for r in hype], pct=True) if hype else NOT_RUN
+    lines.append(f"| HyPE success rate | {PAPER_PUSHER_SUCCESS} | {ours} |")
+    paper_base = {"Random": "~1 reward per 10,000 steps",
+                  "PPO-state": "A2C/PPO/Rainbow: no better than random after 20M"}
+    for m in sorted(set(by) - {"HyPE"} | set(paper_base)):
+        runs = by.get(m, [])
+        if runs:
+            frames = _int(float(np.mean([r["frames"] for r in runs])))
+            ours = f"{_score([r['score'] for r in runs], pct=True)} success after {frames} frames"
+        else:
+            ours = NOT_RUN
+        lines.append(f"| {m} success rate | {paper_base.get(m, '-')} | {ours} |")
+    return "\n".join(lines) + "\n"
+
+
+def compare(results: list[dict], problems: Sequence[str] = ()) -> str:
+    """Both tables (Markdown), then any skipped files."""
+    text = breakout_table(results) + "\n" + pusher_table(results)
+    if problems:
+        text += "\nSkipped files:\n" + "".join(f"- {p}\n" for p in problems)
+    return text
+
+
+def main(argv: list[str] | None = None) -> str:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", nargs="+", type=Path, default=[Path("runs")],
+                    help="run directories (searched recursively for results.json)")
+    ap.add_argument("--out", type=Path, default=None, help="also write the tables here")
+    args = ap.parse_args(argv)
+    results, problems = load_results(args.runs)
+    text = compare(results, problems)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    if not results:
+        print("no results.json found under " + ", ".join(map(str, args.runs)), file=sys.stderr)
+    return text
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,156 @@
+"""experiments/baselines.py (flat PPO, CMA-ES "Base", random) and experiments/compare.py."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import baselines as bl
+from experiments import compare as cmp
+from hypejax.es_policy import ESConfig
+from hypejax.ppo import PPOConfig
+
+TINY = bl.BaselineConfig(
+    # Games are capped at test_steps, so training episodes finish within the budget.
+    budget=128, test_games=2, test_steps=64,
+    ppo=PPOConfig(num_envs=2, num_steps=16, total_timesteps=32, update_epochs=1, num_minibatches=1),
+    es=ESConfig(population_size=4, num_generations=1, episodes_per_candidate=1, episode_length=32),
+    cnn_channels=(4, 4, 4),
+)
+
+
+def _check_curve(res, env):
+    bl.validate_results(res)
+    assert res["env"] == env and res["score_metric"] == bl.SCORE_METRIC[env]
+    c = np.asarray(res["curve"], float).reshape(-1, 2)
+    assert len(c) >= 1 and np.all(np.diff(c[:, 0]) >= 0) and np.all(c[:, 0] > 0)
+    assert np.all(np.isfinite(c[:, 1])) and np.isfinite(res["score"])
+    assert res["frames"] >= c[-1, 0]
+
+
+@pytest.mark.parametrize("method", ["random", "cmaes", "ppo-state"])
+def test_state_baselines_run_and_return_curves(method):
+    res = bl.run_baseline(method, "breakout", jax.random.PRNGKey(0), TINY)
+    _check_curve(res, "breakout")
+    assert res["method"] == bl.METHODS[method]
+
+
+def test_ppo_pixels_runs_on_stacked_uint8_frames():
+    env, p = bl._base_env("breakout", True, 64)
+    w = bl.ObsWrapper(env, "pixels", stack=2)
+    obs, st = w.reset(jax.random.PRNGKey(0), p)
+    assert obs.shape == (2 * 84 * 84,) and obs.dtype == np.uint8
+    obs2, st2, *_ = w.step(jax.random.PRNGKey(1), st, np.int32(3), p)
+    # The newest slot is the new frame, the oldest the previous one.
+    np.testing.assert_array_equal(np.asarray(obs2[: 84 * 84]), np.asarray(obs[84 * 84:]))
+    np.testing.assert_array_equal(np.asarray(obs2[84 * 84:]).reshape(84, 84),
+                                  np.asarray(env.render(st2.base, p)))
+    res = bl.run_baseline("ppo-pixels", "breakout", jax.random.PRNGKey(0), TINY)
+    _check_curve(res, "breakout")
+
+
+def test_wrapper_bad_input():
+    env, p = bl._base_env("breakout", False, 64)
+    with pytest.raises(ValueError, match="kind"):
+        bl.ObsWrapper(env, "rgb")
+    with pytest.raises(ValueError, match="pixels env"):
+        bl.ObsWrapper(env, "pixels")
+    with pytest.raises(ValueError):
+        bl.run_baseline("rainbow", "breakout", jax.random.PRNGKey(0), TINY)
+    with pytest.raises(ValueError):
+        bl.run_baseline("random", "atari", jax.random.PRNGKey(0), TINY)
+
+
+def test_random_score_matches_direct_measurement():
+    import envs
+
+    cfg = bl.BaselineConfig(budget=1, test_games=128, test_steps=600)
+    res = bl.run_random("breakout", jax.random.PRNGKey(3), cfg)
+    env, p = envs.make("Breakout-state", max_steps_in_episode=600)
+
+    def game(key):  # an independent path: envs.rollout, score up to the first done
+        tr = envs.rollout(env, key, None, 600, p)
+        return tr["reward"], tr["terminated"] | tr["truncated"]
+
+    rew, done = (np.asarray(x) for x in jax.jit(jax.vmap(game))(
+        jax.random.split(jax.random.PRNGKey(4), 128)))
+    first = np.argmax(done, axis=1)
+    assert done.any(axis=1).all()
+    direct = np.array([rew[i, : first[i] + 1].sum() for i in range(128)])
+    se = np.sqrt(res["score_std"] ** 2 / 128 + direct.var() / 128)
+    assert abs(res["score"] - direct.mean()) < 4 * se + 1e-6, (res["score"], direct.mean())
+
+
+def test_base_cmaes_beats_random_on_breakout():
+    es = ESConfig(population_size=10, num_generations=1, episodes_per_candidate=2,
+                  episode_length=500, sigma0=1.0)
+    cfg = bl.BaselineConfig(budget=10 * 11 * 2 * 500, test_games=16, test_steps=1000, es=es)
+    base = bl.run_cmaes("breakout", jax.random.PRNGKey(0), cfg)
+    rnd = bl.run_random("breakout", jax.random.PRNGKey(0), cfg)
+    assert base["generations"] == 10 and base["frames"] == 110_000
+    # Measured (seeds 0-2): Base 12-17 blocks per 1000-step game, random ~1.
+    assert base["score"] > rnd["score"] + 3.0, (base["score"], rnd["score"])
+
+
+def test_results_json_roundtrip_and_validation(tmp_path):
+    res = {"method": "Random", "env": "pusher", "seed": 0, "frames": 10, "score": 0.0,
+           "score_metric": "success rate", "curve": [[5, 0.0], [10, 0.0]]}
+    path = bl.write_results(res, tmp_path / "r")
+    assert json.loads(path.read_text()) == res
+    for bad in ({**res, "env": "mars"}, {**res, "curve": [[10, 0.0], [5, 0.0]]},
+                {k: v for k, v in res.items() if k != "frames"}, {**res, "seed": "0"}):
+        with pytest.raises(ValueError):
+            bl.validate_results(bad)
+
+
+# ------------------------------------------------------------------ compare
+def _write(tmp, name, **kw):
+    res = {"seed": 0, "score_metric": "x", "curve": [], **kw}
+    bl.write_results(res, tmp / name)
+
+
+def test_compare_tables_from_synthetic_results(tmp_path):
+    _write(tmp_path, "a", method="Base-CMAES", env="breakout", frames=60_000, score=250.0,
+           curve=[[10_000, 10.0], [40_000, 244.0], [60_000, 260.0]])
+    _write(tmp_path, "b", method="Base-CMAES", env="breakout", seed=1, frames=60_000, score=200.0,
+           curve=[[20_000, 100.0], [60_000, 250.0]])
+    _write(tmp_path, "c", method="PPO-pixels", env="breakout", frames=100_000, score=3.0,
+           curve=[[50_000, 1.0], [100_000, 3.5]])
+    _write(tmp_path, "d", method="HyPE", env="pusher", frames=2_504_000, score=0.9,
+           stages=[{"name": "random", "frames": 1000, "wall_s": 1.0},
+                   {"name": "gripper options", "frames": 3000, "wall_s": 1.0},
+                   {"name": "block", "frames": 1_500_000, "wall_s": 1.0},
+                   {"name": "reward", "frames": 1_000_000, "wall_s": 1.0}])
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "results.json").write_text("{not json")
+    results, problems = cmp.load_results([tmp_path])
+    assert len(results) == 4 and len(problems) == 1 and "junk" in problems[0]
+    text = cmp.compare(results, problems)
+    lines = text.splitlines()
+    assert "| Base | 52,000 | 50,000 | 225.0 +- 25.0 (n=2) | 60,000 | Base-CMAES |" in lines
+    assert "| HyPE | 55,500 | not run | not run | - | - |" in lines
+    assert "| Rainbow | ~1,000,000 | not run | not run | - | - |" in lines
+    assert ("| A2C & PPO | >1,500,000 | not reached in 100,000 (best 3.5) | 3.0 | 100,000 "
+            "| PPO-pixels |") in lines
+    assert "| HyPE Random steps | 2,000 | 1,000 |" in lines
+    assert "| HyPE Gripper steps | 2,000 | 3,000 |" in lines
+    assert "| HyPE Block steps | 1,500,000 | 1,500,000 |" in lines
+    assert "| HyPE Reward steps | 1,000,000 | 1,000,000 |" in lines
+    assert "| HyPE success rate | 90-95% | 90.0% |" in lines
+    assert any(l.startswith("| PPO-state success rate |") and l.endswith("| not run |") for l in lines)
+    assert cmp.frames_to_reach([[1, 0.0], [5, 244.0]], 244) == 5
+    assert cmp.frames_to_reach([[1, 0.0]], 244) is None
+    # Partly reached.
+    _write(tmp_path, "e", method="Base-CMAES", env="breakout", seed=2, frames=10, score=1.0,
+           curve=[[10, 1.0]])
+    results, _ = cmp.load_results([tmp_path])
+    assert "| Base | 52,000 | 50,000 (2/3 reached) |" in cmp.breakout_table(results)
+
+
+def test_compare_cli(tmp_path, capsys):
+    _write(tmp_path, "a", method="Random", env="breakout", frames=100, score=1.0, curve=[[100, 1.0]])
+    out = tmp_path / "tables.md"
+    text = cmp.main(["--runs", str(tmp_path), "--out", str(out)])
+    assert out.read_text() == text
+    assert "| Random | - | not reached in 100 (best 1.0) | 1.0 | 100 | Random |" in text
