@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from hypejax.initializers import orthogonal  # LAPACK-free: flax's QR-based one deadlocks batched under jit here
 from hypejax.ppo import PPOConfig, make_train
 
 
@@ -43,13 +44,13 @@ class ActorCritic(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = x.astype(jnp.float32) / 84.0  # Pusher pixel coordinates -> ~[0, 1]
-        init = nn.initializers.orthogonal(np.sqrt(2))
+        init = orthogonal(np.sqrt(2))
         a = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(x))
         a = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(a))
-        logits = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(0.01))(a)
+        logits = nn.Dense(self.num_actions, kernel_init=orthogonal(0.01))(a)
         c = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(x))
         c = nn.tanh(nn.Dense(self.hidden, kernel_init=init)(c))
-        v = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(c)
+        v = nn.Dense(1, kernel_init=orthogonal(1.0))(c)
         return logits, jnp.squeeze(v, axis=-1)
 
 

@@ -52,6 +52,8 @@ from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
+
+from hypejax.initializers import orthogonal
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -234,7 +236,7 @@ class NatureCNN(nn.Module):
         stack = n // (h * w)
         x = x.reshape((-1, stack, h, w)).astype(jnp.float32) * self.scale
         x = jnp.transpose(x, (0, 2, 3, 1))  # NHWC
-        ortho = nn.initializers.orthogonal
+        ortho = orthogonal  # LAPACK-free: see hypejax.initializers
         for c, k, s in zip(self.channels, (8, 4, 3), (4, 2, 1)):
             x = nn.relu(nn.Conv(c, (k, k), (s, s), padding="VALID", kernel_init=ortho(2**0.5))(x))
         x = x.reshape((x.shape[0], -1))

@@ -21,6 +21,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hypejax.initializers import orthogonal
+
 # Order of the features psi_l in :func:`object_features`.
 FEATURE_NAMES = ("source", "target", "relative", "source_velocity", "target_velocity")
 NUM_FEATURES = len(FEATURE_NAMES)
@@ -92,10 +94,10 @@ class MeanEmbeddingPolicy(nn.Module):
         psi = x.reshape(x.shape[:-1] + (-1, self.feature_dim))  # [..., L, 2]
         h = nn.relu(nn.Dense(self.embed_dim, name="W_emb")(psi)).mean(axis=-2)
         logits = nn.Dense(
-            self.num_actions, name="W_ff", kernel_init=nn.initializers.orthogonal(0.01)
+            self.num_actions, name="W_ff", kernel_init=orthogonal(0.01)
         )(h)
         hv = nn.relu(nn.Dense(self.embed_dim, name="W_emb_v")(psi)).mean(axis=-2)
-        value = nn.Dense(1, name="W_v", kernel_init=nn.initializers.orthogonal(1.0))(hv)
+        value = nn.Dense(1, name="W_v", kernel_init=orthogonal(1.0))(hv)
         return logits, value[..., 0]
 
 
@@ -112,12 +114,12 @@ class MLPPolicy(nn.Module):
         a = x
         v = x
         for i, width in enumerate(self.hidden):
-            a = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(2**0.5), name=f"pi_{i}")(a))
-            v = nn.tanh(nn.Dense(width, kernel_init=nn.initializers.orthogonal(2**0.5), name=f"v_{i}")(v))
+            a = nn.tanh(nn.Dense(width, kernel_init=orthogonal(2**0.5), name=f"pi_{i}")(a))
+            v = nn.tanh(nn.Dense(width, kernel_init=orthogonal(2**0.5), name=f"v_{i}")(v))
         logits = nn.Dense(
-            self.num_actions, kernel_init=nn.initializers.orthogonal(0.01), name="pi_out"
+            self.num_actions, kernel_init=orthogonal(0.01), name="pi_out"
         )(a)
-        value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="v_out")(v)
+        value = nn.Dense(1, kernel_init=orthogonal(1.0), name="v_out")(v)
         return logits, value[..., 0]
 
 
