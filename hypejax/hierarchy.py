@@ -140,7 +140,8 @@ class OptionSet:
         original re-chose every step: 1).
       interrupt: static; also re-choose as soon as the held lower option's
         termination set (Eq. 5) was reached on the last transition.
-      pos_scale, vel_scale: static feature scales (see ``object_features``).
+      pos_scale, vel_scale, rel_scale: static feature scales (see
+        ``object_features``; ``rel_scale`` None: ``pos_scale``).
       name: static label (e.g. "paddle").
     """
 
@@ -154,6 +155,7 @@ class OptionSet:
     interrupt: bool = struct.field(pytree_node=False, default=False)
     pos_scale: float = struct.field(pytree_node=False, default=84.0)
     vel_scale: float = struct.field(pytree_node=False, default=4.0)
+    rel_scale: float | None = struct.field(pytree_node=False, default=None)
     name: str = struct.field(pytree_node=False, default="")
 
     @property
@@ -162,7 +164,8 @@ class OptionSet:
 
     def logits(self, k: jax.Array, src, tar, src_prev, tar_prev) -> jax.Array:
         """Logits float32[num_actions] of option k given object positions."""
-        feats = object_features(src, tar, src_prev, tar_prev, self.pos_scale, self.vel_scale)
+        feats = object_features(src, tar, src_prev, tar_prev, self.pos_scale, self.vel_scale,
+                                self.rel_scale)
         logits, _ = self.policy.apply(self.params, option_observation(k, self.num_options, feats))
         return logits
 
@@ -359,6 +362,21 @@ class OptionEnvConfig:
         (E = 1) or ``"action_change"`` (E = the action differs from the
         previous one: the changepoints of the abstract source, Sec. III.A).
       greedy_below: lower levels act greedily instead of sampling.
+      pos_scale, vel_scale, rel_scale: feature scales (``object_features``).
+      reward_source: ``"target"`` (Eq. 6 on the target's displacement, the
+        hypotheses are 2-D displacements) or ``"extrinsic"`` (the abstract
+        reward object, Sec. IV.A: the hypotheses are 1-D changes of the
+        extrinsic reward, from ``proposal.propose_reward``; R = E * B_k with
+        E the source-target proximity of Eq. 2 and B_k "the reward changed by
+        p_k", which is its changepoint C too). The target is then the object
+        the source must be brought to (the pusher's target).
+      end_on_life_loss: also end the episode (``terminated``) when the base
+        env reports ``info["life_lost"]`` (Breakout: the ball got past the
+        paddle). A signal of the environment, like its reward and ``done``
+        (Atari agents' "episodic life"), not an object label: it makes an
+        episode of the ball option last as long as the option keeps the ball
+        in play, so a CMA-ES fitness rewards not missing, and the frames it
+        uses are those of the play actually experienced.
     """
 
     switch_every: int = 50
@@ -370,10 +388,15 @@ class OptionEnvConfig:
     greedy_below: bool = False
     pos_scale: float = 84.0
     vel_scale: float = 4.0
+    rel_scale: float | None = None
+    reward_source: str = "target"
+    end_on_life_loss: bool = False
 
     def __post_init__(self):
         if self.switch_every < 1:
             raise ValueError(f"switch_every must be >= 1, got {self.switch_every}")
+        if self.reward_source not in ("target", "extrinsic"):
+            raise ValueError(f"reward_source must be 'target' or 'extrinsic', got {self.reward_source!r}")
         if self.abstract_eligibility not in ("always", "action_change"):
             raise ValueError(
                 "abstract_eligibility must be 'always' or 'action_change', "
@@ -545,6 +568,10 @@ class OptionEnv(Environment):
         )
         base_obs = self.base_env.observe(base_state, params.base)
         tar_tp1 = locate(params.target, base_obs, prim)
+        if cfg.end_on_life_loss:
+            if "life_lost" not in base_info:
+                raise ValueError(f"end_on_life_loss: {self.base_env.name} reports no info['life_lost']")
+            term = term | base_info["life_lost"]
 
         if not cfg.use_eligibility:
             e = jnp.bool_(True)
@@ -556,16 +583,23 @@ class OptionEnv(Environment):
             )
         else:
             e = rewards.eligible(src_t, tar_t, cfg.eps_prox)
-        c = (
-            rewards.motion_change(state.prev_tar, tar_t, tar_tp1, cfg.cp_tol)
-            if cfg.use_changepoint
-            else jnp.bool_(True)
-        )
-        hits = rewards.terminated(tar_t, tar_tp1, params.hypotheses)
-        # Eq. (6) with E already decided above (a boolean E passes through).
-        reward = rewards.intrinsic_reward(
-            e, tar_t, tar_tp1, c, params.hypotheses, state.k, cfg.eps_prox
-        )
+        if cfg.reward_source == "extrinsic":
+            # The reward object's state is the reward of the transition (0
+            # before it): B_k = it changed by p_k; a change is its C.
+            r = jnp.asarray(r_ext, jnp.float32)
+            hits = rewards.terminated(jnp.zeros((1,)), r[None], params.hypotheses) & (r != 0)
+            reward = (e & hits[state.k]).astype(jnp.float32)
+        else:
+            c = (
+                rewards.motion_change(state.prev_tar, tar_t, tar_tp1, cfg.cp_tol)
+                if cfg.use_changepoint
+                else jnp.bool_(True)
+            )
+            hits = rewards.terminated(tar_t, tar_tp1, params.hypotheses)
+            # Eq. (6) with E already decided above (a boolean E passes through).
+            reward = rewards.intrinsic_reward(
+                e, tar_t, tar_tp1, c, params.hypotheses, state.k, cfg.eps_prox
+            )
 
         switch = state.k_steps + 1 >= cfg.switch_every
         k = jnp.where(switch, self._draw_k(key_k), state.k)
@@ -594,7 +628,8 @@ class OptionEnv(Environment):
         src = locate(params.source, state.base_obs, state.last_action)
         tar = locate(params.target, state.base_obs, state.last_action)
         feats = object_features(
-            src, tar, state.prev_src, state.prev_tar, self.config.pos_scale, self.config.vel_scale
+            src, tar, state.prev_src, state.prev_tar, self.config.pos_scale, self.config.vel_scale,
+            self.config.rel_scale,
         )
         return option_observation(state.k, self.num_options, feats)
 

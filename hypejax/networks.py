@@ -35,6 +35,7 @@ def object_features(
     tar_prev: Any,
     pos_scale: float = 84.0,
     vel_scale: float = 4.0,
+    rel_scale: float | None = None,
 ) -> jax.Array:
     """Features psi_l(phi_src, phi_tar) of Eq. (7): float32[L=5, 2].
 
@@ -42,8 +43,13 @@ def object_features(
     target velocity (velocities are the last one-step displacements
     ``x_t - x_{t-1}``). Positions are divided by ``pos_scale`` (the 84 px
     frame) and velocities by ``vel_scale`` (pixels/step) so that all features
-    are O(1). All inputs float[2] (row, col) pixels.
+    are O(1); the relative position is divided by ``rel_scale`` (default:
+    ``pos_scale``). A small ``rel_scale`` (e.g. 10 px) makes the few pixels
+    that decide an interaction (is the ball left or right of the paddle?)
+    visible to a policy searched by CMA-ES, whose initial weights are O(1).
+    All inputs float[2] (row, col) pixels.
     """
+    rel_scale = pos_scale if rel_scale is None else rel_scale
     src, tar, src_prev, tar_prev = (
         jnp.asarray(x, jnp.float32) for x in (src, tar, src_prev, tar_prev)
     )
@@ -54,7 +60,7 @@ def object_features(
         [
             src / pos_scale,
             tar / pos_scale,
-            (tar - src) / pos_scale,
+            (tar - src) / rel_scale,
             (src - src_prev) / vel_scale,
             (tar - tar_prev) / vel_scale,
         ]

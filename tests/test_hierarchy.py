@@ -1,4 +1,5 @@
 """The option hierarchy (Sec. II.B) and the option-learning MDP (Sec. III.C)."""
+import dataclasses
 
 import flax.linen as nn
 import jax
@@ -405,3 +406,82 @@ def test_ppo_learns_gripper_options_on_option_env():
     print(f"hit rate learned {r_learned:.3f} oracle {r_oracle:.3f} random {r_random:.3f}")
     assert bool(out.finite)
     assert r_learned > 0.9 * r_oracle and r_learned > r_random + 0.3
+
+
+# ------------------------------------------------------------ feature scales, episodic life
+def test_rel_scale_divides_only_the_offset():
+    from hypejax.networks import object_features
+
+    src, tar = jnp.array([70.0, 40.0]), jnp.array([50.0, 45.0])
+    a = object_features(src, tar, src - 1, tar + 2, 84.0, 4.0)
+    b = object_features(src, tar, src - 1, tar + 2, 84.0, 4.0, rel_scale=10.0)
+    np.testing.assert_allclose(b[2], (tar - src) / 10.0)
+    np.testing.assert_allclose(np.delete(np.asarray(b), 2, 0), np.delete(np.asarray(a), 2, 0))
+
+
+def _ball_env(config):
+    env, base_params = envs.make("Breakout-state")
+    paddle = state_slice(0)
+    ball = state_slice(2)
+    hyps = make_hypotheses(jnp.array([[-1.3, 0.0]]), jnp.array([2.2]))
+    params = OptionEnvParams(base=base_params, hierarchy=hierarchy(4), source=paddle,
+                             target=ball, hypotheses=hyps)
+    return OptionEnv(env, params, config)
+
+
+def test_end_on_life_loss_terminates_at_the_first_lost_ball():
+    cfg = OptionEnvConfig(switch_every=100)
+    plain = _ball_env(cfg)
+    life = _ball_env(dataclasses.replace(cfg, end_on_life_loss=True))
+
+    def run(env):
+        p = env.default_params
+        obs, s = env.reset(jax.random.PRNGKey(0), p)
+
+        def body(s, k):
+            # Paddle parked left: the ball is lost within ~60 steps.
+            _, s, r, term, trunc, info = env.step(k, s, jnp.int32(2), p)
+            return s, (term, info["base_info"]["life_lost"])
+
+        return jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 200))[1]
+
+    t_plain, lost = jax.jit(lambda: run(plain))()
+    t_life, lost2 = jax.jit(lambda: run(life))()
+    lost, t_plain, t_life = np.asarray(lost), np.asarray(t_plain), np.asarray(t_life)
+    first = int(np.argmax(lost))
+    assert lost.any() and not t_plain[: first + 1].any()
+    assert t_life[first] and not t_life[:first].any()
+    pusher = _gripper_env(OptionEnvConfig(end_on_life_loss=True))
+    with pytest.raises(ValueError, match="life_lost"):
+        pusher.step(jax.random.PRNGKey(0), pusher.reset(jax.random.PRNGKey(0))[1], jnp.int32(0))
+
+
+@needs_pusher
+def test_extrinsic_reward_source_rewards_the_proposed_reward_change():
+    from envs.pusher import EnvState
+
+    env, base_params = envs.make("Pusher")
+    hyps = make_hypotheses(jnp.array([[1.0]]), jnp.array([0.5]))
+    params = OptionEnvParams(base=base_params, hierarchy=hierarchy(5), source=state_slice(2),
+                             target=state_slice(4), hypotheses=hyps)
+    oenv = OptionEnv(env, params, OptionEnvConfig(eps_prox=12.0, reward_source="extrinsic"))
+    _, s = oenv.reset(jax.random.PRNGKey(0), params)
+
+    def placed(gripper, block, target=(9, 40)):
+        bs = EnvState(gripper=jnp.array(gripper, jnp.int32), block=jnp.array(block, jnp.int32),
+                      target=jnp.array(target, jnp.int32), time=jnp.int32(0))
+        return s.replace(base_state=bs, base_obs=env.state_obs(bs, base_params),
+                         prev_src=jnp.array(block, jnp.float32), prev_tar=jnp.array(target, jnp.float32))
+
+    # Gripper under the block, block under the target: "up" pushes it in.
+    _, _, r, term, _, info = oenv.step(jax.random.PRNGKey(1), placed((25, 40), (18, 40)), jnp.int32(1), params)
+    assert float(info["extrinsic_reward"]) == 1.0 and float(r) == 1.0 and bool(term)
+    assert np.asarray(info["hits"]).tolist() == [True]
+    # No reward change, no reward; and a hypothesis of another change never fires.
+    _, _, r, _, _, info = oenv.step(jax.random.PRNGKey(1), placed((60, 40), (40, 40)), jnp.int32(1), params)
+    assert float(r) == 0.0 and not bool(np.asarray(info["hits"])[0])
+    other = params.replace(hypotheses=make_hypotheses(jnp.array([[-1.0]]), jnp.array([0.5])))
+    _, _, r, _, _, _ = oenv.step(jax.random.PRNGKey(1), placed((25, 40), (18, 40)), jnp.int32(1), other)
+    assert float(r) == 0.0
+    with pytest.raises(ValueError, match="reward_source"):
+        OptionEnvConfig(reward_source="value")
