@@ -29,10 +29,10 @@ ends at the test cap ``test_steps``). Pusher: success rate (fraction of
 
 Frame accounting (``"frames"``, the curves' x-axis): every environment step
 simulated for learning. PPO: ``num_updates * num_envs * num_steps``. CMA-ES:
-hypejax.es_policy's ``episode_steps``, i.e. whole fixed-length rollouts of
-every candidate *and* of the distribution mean (steps after a game ended are
-still simulated and counted), so it over-counts relative to the paper, which
-counted frames of finished games. Random: the frames of its test games. Test
+hypejax.es_policy's ``experienced_steps``: the steps of every candidate's *and*
+the distribution mean's games up to each game's end (the fixed-length scan
+simulates the rest, which is not experience; the paper also counted the
+frames of played games). Random: the frames of its test games. Test
 games are never counted.
 
 Curves: PPO: the mean return of training episodes finished in each update
@@ -426,7 +426,8 @@ def run_cmaes(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -
     out = jax.jit(make_es_train(es, e, p))(k_train)
     check_finite(out, f"cmaes on {env}")
     m = jax.tree.map(np.asarray, out.metrics)
-    frames = np.cumsum(m["episode_steps"].astype(np.int64))
+    # Experience: steps up to each game's end (the scan simulates the rest).
+    frames = np.cumsum(m["experienced_steps"].astype(np.int64))
     score_curve = m["center_fitness"] if es.eval_mean else m["best_fitness"]
     curve = list(zip(frames, score_curve))
     # The test policy is the search mean (greedy); best_params was selected on

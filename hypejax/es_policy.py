@@ -54,6 +54,10 @@ class ESConfig:
         common_random_numbers: all candidates of a generation see the same
             episode keys (start states), which lowers the variance of their
             ranking.
+        max_frames: budget of experienced env steps (0: none). The search
+            stops after the first generation that reaches it (a
+            ``lax.while_loop``: later generations are not computed; their
+            metrics read ``active=False``, NaN fitness, 0 steps).
     """
 
     population_size: int = 10
@@ -65,6 +69,7 @@ class ESConfig:
     greedy: bool = True
     eval_mean: bool = True
     common_random_numbers: bool = True
+    max_frames: int = 0
 
     def __post_init__(self) -> None:
         for name in ("population_size", "num_generations", "episodes_per_candidate",
@@ -72,6 +77,8 @@ class ESConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"ESConfig.{name} must be a positive int, got {v!r}")
+        if not isinstance(self.max_frames, (int, np.integer)) or self.max_frames < 0:
+            raise ValueError(f"ESConfig.max_frames must be an int >= 0, got {self.max_frames!r}")
         if self.population_size < 2:
             raise ValueError("ESConfig.population_size must be >= 2 for CMA-ES")
         if not self.sigma0 > 0:
@@ -103,10 +110,16 @@ class ESOutput:
             ``mean_fitness`` of the generation's population, ``max_fitness_so_far``,
             ``center_fitness`` (the distribution mean's fitness, NaN when
             ``eval_mean`` is off), ``std`` (CMA-ES step size), ``episode_steps``
-            (agent steps simulated in the generation), ``finite`` (bool).
+            (agent steps simulated in the generation), ``experienced_steps``
+            (of those, the steps up to each episode's end), ``active`` (the
+            generation ran within ``max_frames``; inactive ones count no
+            steps and change nothing), ``finite`` (bool).
         total_env_steps: int32 scalar, agent steps simulated (whole rollouts,
             including steps after an episode ended, which a fixed-length scan
             still computes).
+        experienced_steps: int32 scalar, agent steps up to each episode's
+            end: the experience used (the honest sample count when episodes
+            end early).
         finite: bool scalar, every fitness was finite.
         first_nonfinite_update: int32 scalar, first generation with a
             non-finite fitness, or -1 (for :func:`hypejax.ppo.check_finite`).
@@ -117,6 +130,7 @@ class ESOutput:
     mean_params: Any
     metrics: dict[str, jax.Array]
     total_env_steps: jax.Array
+    experienced_steps: jax.Array
     finite: jax.Array
     first_nonfinite_update: jax.Array
 
@@ -142,12 +156,13 @@ def _default_network(config: ESConfig, env: Any, env_params: Any) -> nn.Module:
     return PolicyMLP(num_actions=int(space.n), hidden=config.hidden)
 
 
-def make_evaluate(
+def _make_rollouts(
     config: ESConfig, env: Any, env_params: Any, network: Any
-) -> Callable[[jax.Array, Any], jax.Array]:
-    """``evaluate(key, params) -> float32[]``: mean return over
-    ``config.episodes_per_candidate`` episodes of ``config.episode_length``
-    steps (summed until each episode's first done)."""
+) -> Callable[[jax.Array, Any], tuple[jax.Array, jax.Array]]:
+    """``rollouts(key, params) -> (mean return float32[], steps int32[])``:
+    ``steps`` counts the env steps of the ``episodes_per_candidate`` episodes
+    up to and including each one's first done (the experience a sequential
+    learner would have had; the fixed-length scan simulates the rest too)."""
     cfg = config
 
     def episode(key, params):
@@ -155,7 +170,7 @@ def make_evaluate(
         obs, state = env.reset(k_reset, env_params)
 
         def body(carry, key):
-            obs, state, ret, alive = carry
+            obs, state, ret, alive, steps = carry
             k_act, k_env = jax.random.split(key)
             logits = _logits_of(network.apply(params, obs))
             if cfg.greedy:
@@ -164,20 +179,32 @@ def make_evaluate(
                 action = jax.random.categorical(k_act, logits).astype(jnp.int32)
             obs, state, reward, term, trunc, _ = env.step(k_env, state, action, env_params)
             ret = ret + jnp.where(alive, reward.astype(jnp.float32), 0.0)
+            steps = steps + alive.astype(jnp.int32)
             alive = alive & ~(term | trunc)
-            return (obs, state, ret, alive), None
+            return (obs, state, ret, alive, steps), None
 
-        (_, _, ret, _), _ = jax.lax.scan(
-            body, (obs, state, jnp.float32(0.0), jnp.bool_(True)),
+        (_, _, ret, _, steps), _ = jax.lax.scan(
+            body, (obs, state, jnp.float32(0.0), jnp.bool_(True), jnp.int32(0)),
             jax.random.split(k_run, cfg.episode_length),
         )
-        return ret
+        return ret, steps
 
-    def evaluate(key, params):
+    def rollouts(key, params):
         keys = jax.random.split(key, cfg.episodes_per_candidate)
-        return jax.vmap(episode, in_axes=(0, None))(keys, params).mean()
+        ret, steps = jax.vmap(episode, in_axes=(0, None))(keys, params)
+        return ret.mean(), steps.sum()
 
-    return evaluate
+    return rollouts
+
+
+def make_evaluate(
+    config: ESConfig, env: Any, env_params: Any, network: Any
+) -> Callable[[jax.Array, Any], jax.Array]:
+    """``evaluate(key, params) -> float32[]``: mean return over
+    ``config.episodes_per_candidate`` episodes of ``config.episode_length``
+    steps (summed until each episode's first done)."""
+    rollouts = _make_rollouts(config, env, env_params, network)
+    return lambda key, params: rollouts(key, params)[0]
 
 
 def make_es_train(
@@ -196,7 +223,7 @@ def make_es_train(
     cfg = config
     if network is None:
         network = _default_network(cfg, env, env_params)
-    evaluate = make_evaluate(cfg, env, env_params, network)
+    rollouts = _make_rollouts(cfg, env, env_params, network)
     # Shapes only: the strategy object is static configuration built once.
     obs_struct = jax.eval_shape(env.reset, jax.random.PRNGKey(0), env_params)[0]
     if len(obs_struct.shape) != 1:
@@ -225,15 +252,17 @@ def make_es_train(
 
         def eval_population(key, pop):
             if cfg.common_random_numbers:
-                return jax.vmap(evaluate, in_axes=(None, 0))(key, pop)
+                return jax.vmap(rollouts, in_axes=(None, 0))(key, pop)
             keys = jax.random.split(key, cfg.population_size)
-            return jax.vmap(evaluate)(keys, pop)
+            return jax.vmap(rollouts)(keys, pop)
 
         def generation(carry, key):
-            es_state, best_params, best_fit = carry
+            es_state0, best0, best_fit0, used = carry
+            es_state, best_params, best_fit = es_state0, best0, best_fit0
+            active = (used < cfg.max_frames) if cfg.max_frames else jnp.bool_(True)
             k_ask, k_eval, k_tell, k_center = jax.random.split(key, 4)
             pop, es_state = es.ask(k_ask, es_state, es_params)
-            fitness = eval_population(k_eval, pop)
+            fitness, steps = eval_population(k_eval, pop)
             finite = jnp.isfinite(fitness).all()
             # A NaN candidate must not win the argmax nor poison the update.
             safe = jnp.where(jnp.isfinite(fitness), fitness, -jnp.inf)
@@ -247,25 +276,62 @@ def make_es_train(
                                                           jnp.finfo(jnp.float32).min), es_state,
                                   es_params)
             if cfg.eval_mean:
-                center = evaluate(k_center, es.get_mean(es_state))
+                center, center_steps = rollouts(k_center, es.get_mean(es_state))
             else:
-                center = jnp.float32(jnp.nan)
+                center, center_steps = jnp.float32(jnp.nan), jnp.int32(0)
             n_eval = cfg.population_size + int(cfg.eval_mean)
+            experienced = jnp.where(active, steps.sum() + center_steps, 0).astype(jnp.int32)
+            # Past the budget: keep the previous state (nothing learned).
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(active, a, b), new, old)
+            es_state = keep(es_state, es_state0)
+            best_params = keep(best_params, best0)
+            best_fit = jnp.where(active, best_fit, best_fit0)
             metrics = {
-                "best_fitness": safe[i],
-                "mean_fitness": fitness.mean(),
+                "best_fitness": jnp.where(active, safe[i], jnp.nan),
+                "mean_fitness": jnp.where(active, fitness.mean(), jnp.nan),
                 "max_fitness_so_far": best_fit,
-                "center_fitness": center,
+                "center_fitness": jnp.where(active, center, jnp.nan),
                 "std": jnp.asarray(es_state.std, jnp.float32),
-                "episode_steps": jnp.int32(n_eval * cfg.episodes_per_candidate * cfg.episode_length),
-                "finite": finite,
+                "episode_steps": jnp.where(
+                    active, n_eval * cfg.episodes_per_candidate * cfg.episode_length, 0
+                ).astype(jnp.int32),
+                "experienced_steps": experienced,
+                "active": active,
+                "finite": finite | ~active,
             }
-            return (es_state, best_params, best_fit), metrics
+            return (es_state, best_params, best_fit, used + experienced), metrics
 
-        carry = (es_state, params0, jnp.float32(-jnp.inf))
-        (es_state, best_params, best_fit), metrics = jax.lax.scan(
-            generation, carry, jax.random.split(k_gens, cfg.num_generations)
-        )
+        carry = (es_state, params0, jnp.float32(-jnp.inf), jnp.int32(0))
+        keys = jax.random.split(k_gens, cfg.num_generations)
+        if not cfg.max_frames:
+            (es_state, best_params, best_fit, _), metrics = jax.lax.scan(generation, carry, keys)
+        else:
+            # A while loop stops computing at the budget (a scan would still
+            # simulate the remaining generations only to discard them).
+            G = cfg.num_generations
+            shapes = jax.eval_shape(generation, carry, keys[0])[1]
+            ms0 = jax.tree.map(lambda x: jnp.zeros((G,) + x.shape, x.dtype), shapes)
+
+            def cond(c):
+                g, carry, _ = c
+                return (g < G) & (carry[3] < cfg.max_frames)
+
+            def body(c):
+                g, carry, ms = c
+                carry, m = generation(carry, keys[g])
+                return g + 1, carry, jax.tree.map(lambda a, x: a.at[g].set(x), ms, m)
+
+            g_end, (es_state, best_params, best_fit, _), ms = jax.lax.while_loop(
+                cond, body, (jnp.int32(0), carry, ms0)
+            )
+            # Generations never run read as the budget-spent ones of a scan.
+            ran = jnp.arange(G) < g_end
+            fill = {
+                "best_fitness": jnp.nan, "mean_fitness": jnp.nan, "center_fitness": jnp.nan,
+                "max_fitness_so_far": best_fit, "std": jnp.asarray(es_state.std, jnp.float32),
+                "episode_steps": 0, "experienced_steps": 0, "active": False, "finite": True,
+            }
+            metrics = {k: jnp.where(ran, v, jnp.asarray(fill[k], v.dtype)) for k, v in ms.items()}
         fin = metrics["finite"]
         return ESOutput(
             best_params=best_params,
@@ -273,6 +339,7 @@ def make_es_train(
             mean_params=es.get_mean(es_state),
             metrics=metrics,
             total_env_steps=metrics["episode_steps"].sum(),
+            experienced_steps=metrics["experienced_steps"].sum(),
             finite=fin.all(),
             first_nonfinite_update=jnp.where(fin.all(), -1, jnp.argmin(fin)).astype(jnp.int32),
         )

@@ -88,7 +88,10 @@ def test_base_cmaes_beats_random_on_breakout():
     cfg = bl.BaselineConfig(budget=10 * 11 * 2 * 500, test_games=16, test_steps=1000, es=es)
     base = bl.run_cmaes("breakout", jax.random.PRNGKey(0), cfg)
     rnd = bl.run_random("breakout", jax.random.PRNGKey(0), cfg)
-    assert base["generations"] == 10 and base["frames"] == 110_000
+    # Frames are experience: steps up to each game's end, at most the
+    # 10 x 11 x 2 x 500 simulated.
+    assert base["generations"] == 10 and 10 * 11 * 2 * 50 < base["frames"] <= 110_000
+    assert base["frames"] == base["curve"][-1][0]
     # Measured (seeds 0-2): Base 12-17 blocks per 1000-step game, random ~1.
     assert base["score"] > rnd["score"] + 3.0, (base["score"], rnd["score"])
 

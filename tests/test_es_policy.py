@@ -150,3 +150,44 @@ def test_bad_inputs_rejected(cartpole):
     ev = make_evaluate(cfg, env, params, TupleNet())
     p = TupleNet().init(jax.random.PRNGKey(0), jnp.zeros(4))
     assert float(ev(jax.random.PRNGKey(0), p)) > 0
+
+
+# ------------------------------------------------------------ frame accounting and budget
+def _short_breakout(cap):
+    import envs
+
+    env, params = envs.make("Breakout-state")
+    return env, params.replace(max_steps_in_episode=cap)
+
+
+def test_experienced_steps_stop_at_episode_end():
+    # Games truncated at 30 steps, rollouts 50 long: experience is 30 a game.
+    env, params = _short_breakout(30)
+    cfg = ESConfig(population_size=4, num_generations=2, episodes_per_candidate=3,
+                   episode_length=50, hidden=4)
+    out = jax.jit(make_es_train(cfg, env, params))(jax.random.PRNGKey(0))
+    per_gen = (4 + 1) * 3
+    np.testing.assert_array_equal(out.metrics["episode_steps"], [per_gen * 50] * 2)
+    np.testing.assert_array_equal(out.metrics["experienced_steps"], [per_gen * 30] * 2)
+    assert int(out.experienced_steps) == 2 * per_gen * 30 < int(out.total_env_steps)
+
+
+def test_max_frames_stops_the_search():
+    env, params = _short_breakout(30)
+    per_gen = (4 + 1) * 2 * 30
+    cfg = ESConfig(population_size=4, num_generations=6, episodes_per_candidate=2,
+                   episode_length=40, hidden=4, max_frames=2 * per_gen + 1)
+    out = jax.jit(make_es_train(cfg, env, params))(jax.random.PRNGKey(1))
+    m = jax.tree.map(np.asarray, out.metrics)
+    # Generations 0-2 run (the third starts below the budget), 3-5 do nothing.
+    np.testing.assert_array_equal(m["active"], [True, True, True, False, False, False])
+    np.testing.assert_array_equal(m["experienced_steps"], [per_gen] * 3 + [0] * 3)
+    assert int(out.experienced_steps) == 3 * per_gen
+    assert np.isnan(m["best_fitness"][3:]).all() and np.isfinite(m["best_fitness"][:3]).all()
+    assert (m["std"][3:] == m["std"][2]).all() and bool(out.finite)
+    # An unlimited run with the same key agrees on the generations both ran.
+    free = jax.jit(make_es_train(cfg.__class__(**{**cfg.__dict__, "max_frames": 0}), env, params))(
+        jax.random.PRNGKey(1))
+    np.testing.assert_allclose(np.asarray(free.metrics["best_fitness"])[:3], m["best_fitness"][:3])
+    with pytest.raises(ValueError, match="max_frames"):
+        ESConfig(max_frames=-1)
