@@ -101,6 +101,18 @@ class ProposalConfig:
       max_iter: variational EM iterations of the DP-GMM.
       weight_concentration_prior: the DP concentration gamma (None: sklearn's
         default 1 / n_components).
+      max_hypotheses: keep only this many of the kept clusters, the first
+        in ``rank`` order (None: all). Tolerances are computed before the cut,
+        so with ``disjoint`` a kept option's termination set still stops
+        halfway to a dropped cluster. The paper's Breakout ended with one ball
+        option, "bounce off the paddle", because bounces were too rare to split.
+      rank: order of the hypotheses: ``"count"`` (most correlated
+        interactions first) or ``"lift"``: how much more often the target's
+        motion changes into p_k near the source than away from it,
+        lift_k = P(beta_k | c, e) / P(beta_k | c, not e) (add-one smoothed).
+        A displacement the target also changes into on its own (a ball
+        bouncing off a side wall next to the paddle) has lift ~1; one only the
+        source causes (a bounce off the paddle) has a high lift.
     """
 
     n_components: int = 10
@@ -111,8 +123,16 @@ class ProposalConfig:
     eps_prox: float = 8.0
     max_iter: int = 500
     weight_concentration_prior: float | None = None
+    max_hypotheses: int | None = None
+    rank: str = "count"
 
     def __post_init__(self):
+        if self.rank not in ("count", "lift"):
+            raise ValueError(f"rank must be 'count' or 'lift', got {self.rank!r}")
+        if self.max_hypotheses is not None and (
+            not isinstance(self.max_hypotheses, (int, np.integer)) or self.max_hypotheses < 1
+        ):
+            raise ValueError(f"max_hypotheses must be None or an int >= 1, got {self.max_hypotheses!r}")
         if self.n_components < 1:
             raise ValueError(f"n_components must be >= 1, got {self.n_components}")
         if self.min_count < 1:
@@ -251,6 +271,7 @@ def propose(
     eligible: Any | None,
     config: ProposalConfig = ProposalConfig(),
     seed: int = 0,
+    valid: Any | None = None,
 ) -> Hypotheses:
     """Propose hypotheses p_k about how ``source`` moves ``target`` (Eq. 5).
 
@@ -265,6 +286,9 @@ def propose(
         proximity of ``source`` and ``target`` at time t).
       config: static :class:`ProposalConfig`.
       seed: random_state of the DP-GMM; equal seeds give equal hypotheses.
+      valid: optional bool[T], transitions that are motions (for
+        ``rank="lift"``: the changepoints away from the source it compares
+        with; default all).
 
     Returns:
       :class:`Hypotheses` with K >= 0; when K = 0 ``reason`` says why (no
@@ -293,6 +317,26 @@ def propose(
     diag = hyps.diag()
     diag["num_changepoints"] = int(np.asarray(changepoints).sum())
     diag["num_eligible"] = int(np.asarray(eligible).sum())
+    if hyps.num and (config.rank == "lift" or config.max_hypotheses is not None):
+        means, eps, counts = (np.asarray(a) for a in (hyps.means, hyps.eps, hyps.counts))
+        if config.rank == "lift":
+            t = tar.shape[0]
+            v = np.ones(t, bool) if valid is None else _as_mask(valid, "valid", t)
+            far = _as_mask(changepoints, "changepoints", t) & ~_as_mask(eligible, "eligible", t) & v
+            away = correlated_displacements(tar, far, np.ones(t, bool))
+            inside = lambda d: np.linalg.norm(d[:, None, :] - means[None], axis=-1) <= eps[None]
+            n_in, n_out = len(disp), len(away)
+            lift = ((inside(disp).sum(0) + 1) / (n_in + 1)) / ((inside(away).sum(0) + 1) / (n_out + 1))
+            order = np.argsort(-lift, kind="stable")
+            means, eps, counts, lift = means[order], eps[order], counts[order], lift[order]
+            diag["lift"] = tuple(round(float(x), 3) for x in lift)
+        if config.max_hypotheses is not None and len(counts) > config.max_hypotheses:
+            diag["num_truncated"] = int(len(counts) - config.max_hypotheses)
+            means, eps, counts = (a[: config.max_hypotheses] for a in (means, eps, counts))
+            if "lift" in diag:
+                diag["lift"] = diag["lift"][: config.max_hypotheses]
+        hyps = hyps.replace(means=jnp.asarray(means, jnp.float32), eps=jnp.asarray(eps, jnp.float32),
+                            counts=jnp.asarray(counts, jnp.int32))
     return hyps.replace(diagnostics=tuple(sorted(diag.items())))
 
 

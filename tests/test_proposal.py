@@ -228,3 +228,47 @@ def test_pusher_random_data_gives_the_five_gripper_motions():
     means = np.asarray(h.means)
     for m in want:
         assert np.min(np.linalg.norm(means - m, axis=1)) < 0.5
+
+
+def test_max_hypotheses_keeps_the_most_populated():
+    rng = np.random.default_rng(2)
+    motions = np.array([[-1.5, 0.3], [1.0, 1.0]])
+    target, c, e = _trajectory(rng, motions, [45, 20], noise=0.1)
+    full = propose(None, target, c, e, ProposalConfig(min_count=15), seed=0)
+    top = propose(None, target, c, e, ProposalConfig(min_count=15, max_hypotheses=1), seed=0)
+    assert full.num == 2 and top.num == 1
+    np.testing.assert_allclose(top.means[0], full.means[0])
+    np.testing.assert_allclose(top.eps[0], full.eps[0])  # disjoint from the dropped one
+    assert np.linalg.norm(np.asarray(top.means[0]) - motions[0]) < 0.3
+    assert top.diag()["num_truncated"] == 1 and int(top.counts[0]) >= 40
+    with pytest.raises(ValueError, match="max_hypotheses"):
+        ProposalConfig(max_hypotheses=0)
+
+
+def test_rank_by_lift_prefers_what_only_the_source_causes():
+    # A: the target turns into (-1.5, 0.3) only near the source (25 times);
+    # B: it turns into (1, 1) near the source (40) and as often elsewhere (200).
+    rng = np.random.default_rng(3)
+    steps, c, e = [], [], []
+    for m, n, near in (([-1.5, 0.3], 25, True), ([1.0, 1.0], 40, True), ([1.0, 1.0], 200, False),
+                       ([0.0, -2.0], 300, False)):
+        for _ in range(n):
+            steps.append(np.asarray(m) + rng.normal(0, 0.05, 2))
+            c.append(m != [0.0, -2.0])
+            e.append(near)
+    order = rng.permutation(len(steps))
+    steps = np.asarray(steps)[order]
+    c = np.concatenate([np.asarray(c)[order], [False]])
+    e = np.concatenate([np.asarray(e)[order], [False]])
+    target = np.concatenate([[[40.0, 40.0]], 40.0 + np.cumsum(steps, axis=0)])
+    by_count = propose(None, target, c, e, ProposalConfig(min_count=15, max_hypotheses=1), seed=0)
+    by_lift = propose(None, target, c, e, ProposalConfig(min_count=15, max_hypotheses=1, rank="lift"), seed=0)
+    assert np.linalg.norm(np.asarray(by_count.means[0]) - [1.0, 1.0]) < 0.2
+    assert np.linalg.norm(np.asarray(by_lift.means[0]) - [-1.5, 0.3]) < 0.2
+    lift = by_lift.diag()["lift"]
+    assert len(lift) == 1 and lift[0] > 3.0
+    # Without a cut, lift only reorders: the same hypotheses as by count.
+    both = propose(None, target, c, e, ProposalConfig(min_count=15, rank="lift"), seed=0)
+    assert both.num == 2 and sorted(np.asarray(both.counts).tolist()) == [25, 40]
+    with pytest.raises(ValueError, match="rank"):
+        ProposalConfig(rank="size")
