@@ -81,6 +81,7 @@ __all__ = [
     "PipelineConfig",
     "learn_pusher_hierarchy",
     "learn_breakout_hierarchy",
+    "pusher_success_rate",
     "record_options",
 ]
 
@@ -107,6 +108,10 @@ class EvaluationConfig:
       network: PPO policy of each option: ``"mean_embedding"`` (Eq. 7) or
         ``"mlp"``.
       embed_dim: N of Eq. (7) (the paper's pusher: 4096).
+      es_inputs: rows of ``object_features`` (names in
+        ``hypejax.networks.FEATURE_NAMES``) fed to the CMA-ES MLP; None: all.
+        The original ball option saw only the ball-paddle offset and the
+        ball's velocity (``("relative", "target_velocity")``).
       mlp_hidden: hidden widths of the ``"mlp"`` network.
       duration, interrupt: static execution settings of the returned
         :class:`~hypejax.hierarchy.OptionSet` when it is used as a lower level.
@@ -124,6 +129,8 @@ class EvaluationConfig:
     network: str = "mean_embedding"
     embed_dim: int = 128
     mlp_hidden: tuple = (64, 64)
+    es_inputs: tuple | None = None
+    es_select: str = "best"
     duration: int = 1
     interrupt: bool = False
     name: str = "options"
@@ -145,6 +152,16 @@ class EvaluationConfig:
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"EvaluationConfig.{f} must be a positive int, got {v!r}")
+        if self.es_select not in ("best", "mean"):
+            raise ValueError(f"es_select must be 'best' or 'mean', got {self.es_select!r}")
+        if self.es_inputs is not None:
+            from hypejax.networks import FEATURE_NAMES
+
+            bad = [n for n in self.es_inputs if n not in FEATURE_NAMES]
+            if bad or not self.es_inputs or len(set(self.es_inputs)) != len(self.es_inputs):
+                raise ValueError(
+                    f"es_inputs must be distinct names from {FEATURE_NAMES}, got {self.es_inputs!r}"
+                )
         if not np.isfinite(self.eps_causal):
             raise ValueError(f"eps_causal must be finite, got {self.eps_causal!r}")
 
@@ -199,13 +216,30 @@ def causal_test(learned: Any, random: Any, eps_causal: Any) -> CausalResult:
 class ESOptionMLP(nn.Module):
     """One option's small policy for CMA-ES: features float[..., F] ->
     ``(logits float[..., A], value float[...] = 0)`` (one tanh hidden layer;
-    the zero value makes it a drop-in head of :class:`OptionSetPolicy`)."""
+    the zero value makes it a drop-in head of :class:`OptionSetPolicy`).
+
+    ``inputs`` (static): names of the ``object_features`` rows to use
+    (``F`` must then be ``2 * NUM_FEATURES``); None uses all F inputs. Fewer
+    inputs is a smaller search space for CMA-ES."""
 
     num_actions: int
     hidden: int = 64
+    inputs: tuple | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        if self.inputs is not None:
+            from hypejax.networks import FEATURE_NAMES, NUM_FEATURES
+
+            if x.shape[-1] != 2 * NUM_FEATURES:
+                raise ValueError(
+                    f"ESOptionMLP with inputs={self.inputs} expects {2 * NUM_FEATURES} features, "
+                    f"got {x.shape[-1]}"
+                )
+            rows = x.reshape(x.shape[:-1] + (NUM_FEATURES, 2))
+            x = rows[..., [FEATURE_NAMES.index(n) for n in self.inputs], :].reshape(
+                x.shape[:-1] + (2 * len(self.inputs),)
+            )
         h = nn.tanh(nn.Dense(self.hidden, name="hidden")(x))
         logits = nn.Dense(self.num_actions, name="out")(h)
         return logits, jnp.zeros(logits.shape[:-1], logits.dtype)
@@ -428,7 +462,8 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
 
         progs["train"] = jax.jit(ppo)
     else:
-        net = OptionSetPolicy(num_options=K, policy=ESOptionMLP(num_actions=A, hidden=config.es.hidden))
+        net = OptionSetPolicy(num_options=K, policy=ESOptionMLP(num_actions=A, hidden=config.es.hidden,
+                                                                  inputs=config.es_inputs))
         head = net.policy
         fixed = _FixedOption(oenv, features_only=True)
 
@@ -508,10 +543,12 @@ def learn_option_set(
     if hypotheses.num == 0:
         reason = hypotheses.reason or "no hypotheses were proposed"
         return _empty_result(config.name, f"option set {config.name!r}: nothing to learn: {reason}")
-    if hypotheses.means.shape[-1] != 2:
+    want_d = 1 if config.option_env.reward_source == "extrinsic" else 2
+    if hypotheses.means.shape[-1] != want_d:
+        kind = "1-D reward changes" if want_d == 1 else "2-D displacements"
         raise ValueError(
-            f"option set {config.name!r}: hypotheses must be 2-D displacements, got D="
-            f"{hypotheses.means.shape[-1]}"
+            f"option set {config.name!r}: hypotheses must be {kind} (reward_source="
+            f"{config.option_env.reward_source!r}), got D={hypotheses.means.shape[-1]}"
         )
     t0 = time.perf_counter()
     env_params = env.default_params if env_params is None else env_params
@@ -535,9 +572,9 @@ def learn_option_set(
         for k, kk in enumerate(jax.random.split(k_train, hypotheses.num)):
             out = progs["train"](kk, oparams, jnp.int32(k))
             check_finite(out, f"option set {config.name!r} (CMA-ES, option {k})")
-            heads.append(out.best_params)
+            heads.append(out.best_params if config.es_select == "best" else out.mean_params)
             metrics.append(out.metrics)
-            train_frames += int(out.total_env_steps)
+            train_frames += int(out.experienced_steps)
         stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *heads)
         params = {"params": {"options": stacked["params"]}}
         metrics = jax.tree.map(lambda *xs: jnp.stack(xs), *metrics)
@@ -553,6 +590,7 @@ def learn_option_set(
         source, target, hypotheses, net, params, oenv.num_actions,
         duration=config.duration, interrupt=config.interrupt,
         pos_scale=config.option_env.pos_scale, vel_scale=config.option_env.vel_scale,
+        rel_scale=config.option_env.rel_scale,
         name=config.name,
     )
     confirmed = subset(trained, np.asarray(causal.passed))
@@ -593,8 +631,14 @@ class PipelineConfig:
         prior also cuts long rests into segments).
       max_disp: with ``drop_null``, also ignore jumps above this many pixels
         per step (re-placements and respawns, not motion).
-      game_steps, games: extrinsic evaluation (Breakout): steps simulated per
-        game (capped; a game of 5 balls usually ends earlier) and games.
+      reward: evaluation of the reward option set (Pusher, Sec. IV.A: over
+        the block options, hypotheses from ``proposal.propose_reward``; None
+        skips the stage). reward_frames: frames of play with random block
+        options for its proposal; reward_proposal: a RewardProposalConfig;
+        success_episodes: episodes of the final success-rate test.
+      game_steps, games: extrinsic evaluation (Breakout): games of 5 balls,
+        each capped at ``game_steps`` steps (the env's own default cap,
+        20k: a policy that never misses plays until it), and their number.
     """
 
     random_frames: int = 2000
@@ -611,8 +655,12 @@ class PipelineConfig:
     drop_null: bool = True
     null_tol: float = 0.5
     max_disp: float = 10.0
-    game_steps: int = 3000
+    game_steps: int = 20_000
     games: int = 8
+    reward: EvaluationConfig | None = None
+    reward_frames: int = 50_000
+    reward_proposal: Any = None
+    success_episodes: int = 64
 
 
 def _pusher_defaults() -> PipelineConfig:
@@ -627,22 +675,36 @@ def _pusher_defaults() -> PipelineConfig:
         option_env=OptionEnvConfig(switch_every=10, use_changepoint=False),
         eps_causal=0.1, eval_envs=8, eval_steps=200, name="gripper",
     )
-    # Block options: with this budget only left/right pushes learn (10x the
-    # random rate, still under eps_causal); 800k steps at 32 envs did worse.
+    # Block options: rel_scale 10 px makes the gripper-block offset, which
+    # decides where to go, O(1) for the policy; with it divided by 84 like the
+    # positions, 400k steps learned only left/right pushes, at 10x the random
+    # rate and under eps_causal.
     high = EvaluationConfig(
         learner="ppo",
         ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=400_000, lr=1e-3,
                       ent_coef=0.01, gamma=0.95),
         # Gripper (8 px) and block (6 px) centres are 7 px apart when they
         # touch, and the gripper moves 3 px within the step that pushes.
-        option_env=OptionEnvConfig(switch_every=50, eps_prox=10.0, use_changepoint=False),
+        option_env=OptionEnvConfig(switch_every=50, eps_prox=10.0, use_changepoint=False,
+                                   rel_scale=10.0),
         eps_causal=0.02, eval_envs=16, eval_steps=300, embed_dim=256, name="block",
     )
     # Random gripper options move the block on only ~1.5% of frames, so the
     # block proposal needs ~100k frames for ~80 pushes per direction.
+    # The reward option (Sec. IV.A): over the block options, rewarded when
+    # the extrinsic reward changes by the proposed +1 while the block is near
+    # the target; its policy sees block and target.
+    reward = EvaluationConfig(
+        learner="ppo",
+        ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=200_000, lr=1e-3,
+                      ent_coef=0.01, gamma=0.98),
+        option_env=OptionEnvConfig(switch_every=300, eps_prox=12.0, rel_scale=10.0,
+                                   reward_source="extrinsic"),
+        eps_causal=0.001, eval_envs=16, eval_steps=600, embed_dim=256, name="reward",
+    )
     return PipelineConfig(
         random_frames=2000, random_hold=3.0, option_frames=100_000, option_hold=5.0,
-        low=low, high=high,
+        low=low, high=high, reward=reward, reward_frames=50_000,
         low_proposal=ProposalConfig(min_count=15),
         high_proposal=ProposalConfig(min_count=30, eps_prox=10.0),
         eps_prox=10.0,
@@ -660,11 +722,20 @@ def _breakout_defaults() -> PipelineConfig:
     )
     high = EvaluationConfig(
         learner="es",
-        # The original ball option: CMA-ES, population 10, MLP 64, ~30 gens.
-        es=ESConfig(population_size=10, num_generations=30, episodes_per_candidate=4,
-                    episode_length=400, sigma0=0.5, hidden=64),
-        option_env=OptionEnvConfig(switch_every=400, eps_prox=8.0, use_changepoint=True),
-        eps_causal=0.002, eval_envs=8, eval_steps=1000, name="ball",
+        # The original ball option: CMA-ES, population 10, MLP 64 hidden, on
+        # the ball-paddle offset and the ball's velocity. An episode ends when
+        # the ball is lost, so a candidate's fitness is the bounces it makes
+        # before its first miss and its frames are the play it got; the search
+        # stops at 40k frames of that experience.
+        es=ESConfig(population_size=10, num_generations=40, episodes_per_candidate=2,
+                    episode_length=1000, sigma0=1.0, hidden=64, max_frames=40_000),
+        es_inputs=("relative", "target_velocity"),
+        # rel_scale 10 px: with /84 the offset that decides left vs right is
+        # ~0.05 and random MLPs ignore it. Paddle options run greedily, as at
+        # test time.
+        option_env=OptionEnvConfig(switch_every=1000, eps_prox=8.0, use_changepoint=True,
+                                   rel_scale=10.0, greedy_below=True, end_on_life_loss=True),
+        eps_causal=0.002, eval_envs=4, eval_steps=1000, name="ball",
     )
     return PipelineConfig(
         random_frames=2000, random_hold=9.0, option_frames=20_000, option_hold=5.0,
@@ -859,15 +930,110 @@ def learn_pusher_hierarchy(
     changepoints of the gripper at action changes) -> gripper options by PPO
     -> play with random gripper options -> block hypotheses (CHAMP changepoints
     of the block while the gripper is within ``eps_prox``) -> block options by
-    PPO over the gripper options. Returns the hierarchy (up to two levels) and
+    PPO over the gripper options -> play with random block options -> the
+    reward hypothesis (block-target proximity at changepoints of the
+    extrinsic reward, Sec. IV.A) -> a reward option by PPO over the block
+    options, on that reward. Returns the hierarchy (up to three levels) and
     a report: per stage the hypotheses, the causal figures, the frames used
     (``data_frames`` for the proposal plus ``frames`` for learning and
-    testing) and the wall time; ``total_frames`` over all stages.
+    testing) and the wall time; ``total_frames`` over all stages; and
+    ``success``: the success rate of the reward option (greedy and sampled)
+    and of random block options.
     """
     from hypejax import changepoints
 
+    import envs
+    from hypejax.proposal import RewardProposalConfig, propose_reward
+
     config = _with_champ(config or _pusher_defaults(), changepoints.PADDLE, changepoints.BALL)
-    return _two_stage(key, "Pusher", 0, 2, 0, config, verbose)
+    h, report = _two_stage(key, "Pusher", 0, 2, 0, config, verbose)
+    if h.depth < 2 or config.reward is None:
+        return h, report
+    env, params = envs.make("Pusher")
+    k_rec, k_learn, k_test = jax.random.split(jax.random.fold_in(key, 3), 3)
+    # Stage 3 (Sec. IV.A): the reward object. Is block-target proximity
+    # correlated with changepoints of the extrinsic reward?
+    t0 = time.perf_counter()
+    data = record_options(k_rec, env, params, h, config.reward_frames, config.option_hold)
+    block, target = data["obs"][:, 2:4], data["obs"][:, 4:6]
+    hyps = propose_reward(block, target, data["reward"], config.reward_proposal or RewardProposalConfig(),
+                          data["done"])
+    name = config.reward.name
+    _log(verbose, f"[{name}] {hyps.num} hypotheses {np.asarray(hyps.means).round(2).tolist()} {hyps.reason}"
+         f" ({int(data['reward'].sum())} rewards in {config.reward_frames} frames)")
+    if hyps.num == 0:
+        report[name] = {"num_hypotheses": 0, "proposal_reason": hyps.reason,
+                        "data_frames": config.reward_frames, "num_confirmed": 0}
+        report["stopped"] = hyps.reason
+        return h, report
+    res = learn_option_set(k_learn, env, params, h, hier.state_slice(2), hier.state_slice(4), hyps,
+                           config.reward)
+    report[name] = _stage_report(hyps, res, config.reward_frames, t0)
+    report[name]["result"] = res
+    _log(verbose, f"[{name}]", {k: v for k, v in report[name].items() if k != "result"})
+    report["total_frames"] = int(report["total_frames"] + config.reward_frames + report[name]["frames"])
+    if res.option_set is None:
+        report["stopped"] = res.reason
+        return h, report
+    h = h.add(res.option_set)
+    below = hier.hierarchy(h.num_primitives, h.levels[:2])
+    report["success"] = {
+        "success_rate_option": pusher_success_rate(k_test, h, 0, config.success_episodes),
+        "success_rate_option_sampled": pusher_success_rate(k_test, h, 0, config.success_episodes,
+                                                           greedy=False),
+        "success_rate_random_block_options": pusher_success_rate(
+            k_test, below, None, config.success_episodes, greedy=False),
+        "episodes": config.success_episodes,
+    }
+    _log(verbose, f"[{name}] success", report["success"])
+    return h, report
+
+
+def _hold_option_episodes(
+    key: jax.Array, env_name: str, h: Hierarchy, option: int | None, episodes: int,
+    steps: int | None, greedy: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``episodes`` episodes of ``env_name`` with the top level of ``h``
+    running ``option`` throughout (None: a uniformly random top option every
+    step), each until its end or ``steps`` steps (None: the env's limit).
+    Returns numpy (extrinsic return float[episodes], any reward > 0 bool[episodes])."""
+    import envs
+
+    env, params = envs.make(env_name)
+    n = h.num_top
+    steps = int(params.max_steps_in_episode) if steps is None else int(steps)
+
+    def episode(key):
+        k0, k1 = jax.random.split(key)
+        obs, state = env.reset(k0, params)
+        hs = hier.init_hstate(h, obs)
+
+        def body(c, key):
+            obs, state, hs, ret, won, alive = c
+            k_o, k_a, k_e = jax.random.split(key, 3)
+            opt = jnp.int32(option) if option is not None else jax.random.randint(k_o, (), 0, n, dtype=jnp.int32)
+            prim, hs = hier.act(k_a, h, hs, obs, opt, greedy=greedy)
+            obs, state, r, term, trunc, _ = env.step(k_e, state, prim, params)
+            ret = ret + jnp.where(alive, r, 0.0)
+            won = won | (alive & (r > 0))
+            alive = alive & ~(term | trunc)
+            return (obs, state, hs, ret, won, alive), None
+
+        c0 = (obs, state, hs, jnp.float32(0), jnp.bool_(False), jnp.bool_(True))
+        (_, _, _, ret, won, _), _ = jax.lax.scan(body, c0, jax.random.split(k1, steps))
+        return ret, won
+
+    ret, won = jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
+    return np.asarray(ret), np.asarray(won)
+
+
+def pusher_success_rate(
+    key: jax.Array, h: Hierarchy, option: int | None, episodes: int, greedy: bool = True
+) -> float:
+    """Fraction of Pusher episodes (300 steps each) in which the block
+    reaches the target when the top level of ``h`` runs ``option`` for the
+    whole episode (None: a uniformly random top option every step)."""
+    return float(_hold_option_episodes(key, "Pusher", h, option, episodes, None, greedy)[1].mean())
 
 
 def breakout_game_score(
@@ -878,31 +1044,7 @@ def breakout_game_score(
     of ``h`` runs ``option`` for the whole game (None: a uniformly random top
     option every step). Games are capped at ``steps`` steps; ``greedy`` runs
     every level's argmax."""
-    import envs
-
-    env, params = envs.make("Breakout-state")
-    n = h.num_top
-
-    def game(key):
-        k0, k1 = jax.random.split(key)
-        obs, state = env.reset(k0, params)
-        hs = hier.init_hstate(h, obs)
-
-        def body(c, key):
-            obs, state, hs, score, alive = c
-            k_o, k_a, k_e = jax.random.split(key, 3)
-            opt = jnp.int32(option) if option is not None else jax.random.randint(k_o, (), 0, n, dtype=jnp.int32)
-            prim, hs = hier.act(k_a, h, hs, obs, opt, greedy=greedy)
-            obs, state, r, term, trunc, _ = env.step(k_e, state, prim, params)
-            score = score + jnp.where(alive, r, 0.0)
-            alive = alive & ~(term | trunc)
-            return (obs, state, hs, score, alive), None
-
-        c0 = (obs, state, hs, jnp.float32(0), jnp.bool_(True))
-        (_, _, _, score, _), _ = jax.lax.scan(body, c0, jax.random.split(k1, steps))
-        return score
-
-    return float(jax.jit(jax.vmap(game))(jax.random.split(key, games)).mean())
+    return float(_hold_option_episodes(key, "Breakout-state", h, option, games, steps, greedy)[0].mean())
 
 
 def learn_breakout_hierarchy(

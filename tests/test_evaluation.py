@@ -212,3 +212,44 @@ def test_bad_inputs(pusher):
     with pytest.raises(TypeError, match="Hypotheses"):
         ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
                             H.state_slice(0), np.zeros((2, 2)), TINY)
+
+
+def test_es_option_mlp_inputs_select_feature_rows():
+    from hypejax.networks import NUM_FEATURES
+
+    full = ev.ESOptionMLP(num_actions=3, hidden=5)
+    sub = ev.ESOptionMLP(num_actions=3, hidden=5, inputs=("relative", "target_velocity"))
+    x = jax.random.normal(jax.random.key(0), (7, 2 * NUM_FEATURES))
+    p = sub.init(jax.random.key(1), x[0])
+    assert p["params"]["hidden"]["kernel"].shape == (4, 5)
+    # Same weights on the picked columns (rows 2 and 4 of [5, 2]) == the sub-MLP.
+    picked = x.reshape(7, NUM_FEATURES, 2)[:, [2, 4]].reshape(7, 4)
+    small = ev.ESOptionMLP(num_actions=3, hidden=5)
+    np.testing.assert_allclose(sub.apply(p, x)[0], small.apply(p, picked)[0], rtol=1e-6)
+    assert full.init(jax.random.key(1), x[0])["params"]["hidden"]["kernel"].shape == (10, 5)
+    with pytest.raises(ValueError, match="expects 10 features"):
+        sub.init(jax.random.key(1), jnp.zeros(6))
+
+
+def test_es_config_fields_validated():
+    with pytest.raises(ValueError, match="es_inputs"):
+        ev.EvaluationConfig(es_inputs=("ball",))
+    with pytest.raises(ValueError, match="es_inputs"):
+        ev.EvaluationConfig(es_inputs=("relative", "relative"))
+    with pytest.raises(ValueError, match="es_select"):
+        ev.EvaluationConfig(es_select="median")
+
+
+def test_extrinsic_scores_of_held_options():
+    # Empty hierarchies: the "options" are the primitive actions.
+    h4 = H.hierarchy(4)
+    a = ev.breakout_game_score(jax.random.key(0), h4, 0, games=4, steps=400)
+    assert a == ev.breakout_game_score(jax.random.key(0), h4, 0, games=4, steps=400) >= 0.0
+    # A parked paddle loses its 5 balls in ~400 steps and hits few blocks;
+    # any reward needs a step: scores grow with the cap and stay <= it.
+    short = ev.breakout_game_score(jax.random.key(0), h4, None, games=4, steps=30)
+    assert short <= 30 and a <= 400
+    ret, won = ev._hold_option_episodes(jax.random.key(1), "Pusher", H.hierarchy(5), None, 8, None, False)
+    assert ret.shape == won.shape == (8,) and set(np.unique(ret)) <= {0.0, 1.0}
+    np.testing.assert_array_equal(ret > 0, won)
+    assert ev.pusher_success_rate(jax.random.key(1), H.hierarchy(5), None, 8, greedy=False) == won.mean()

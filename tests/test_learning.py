@@ -41,11 +41,6 @@ def test_pusher_gripper_options(pusher):
     assert h.levels[0].num_options == 5
 
 
-@pytest.mark.xfail(
-    reason="known gap (issue 4): at the default 400k PPO steps no block option passes "
-    "Eq. 8 (best 0.014 vs 0.0008 random per step, eps 0.02); the paper needed ~1.5M",
-    strict=False,
-)
 def test_pusher_block_options(pusher):
     h, rep = pusher
     b = rep["block"]
@@ -80,5 +75,31 @@ def test_breakout_ball_option(breakout):
     assert b["num_hypotheses"] >= 1 and np.any(means[:, 0] < -0.5), means
     assert any(b["passed"]), b
     assert h.depth == 2
+    # CMA-ES stops at the first generation past its 40k-frame budget.
+    assert b["train_frames"] <= 40_000 + 11 * 2 * 1000, b["train_frames"]
     x = rep["extrinsic"]
-    assert max(x["blocks_per_game_options"]) > 2.0 * x["blocks_per_game_random"], x
+    # Measured (seeds 0-4, 20k-step games): 79-316 blocks per 5-ball game,
+    # random paddle options ~0.5; a tracker that never misses ~300.
+    assert max(x["blocks_per_game_options"]) >= 50.0, x
+    assert max(x["blocks_per_game_options"]) > 20.0 * x["blocks_per_game_random"], x
+
+
+def test_pusher_reward_hypothesis(pusher):
+    h, rep = pusher
+    r = rep["reward"]
+    # Sec. IV.A: block-target proximity correlates with the reward's
+    # changepoints, and the change is +1 (the block reaches the target).
+    assert r["num_hypotheses"] == 1 and abs(r["hypotheses"][0][0] - 1.0) < 1e-6, r
+    assert r["hypothesis_counts"][0] >= 5
+
+
+@pytest.mark.xfail(
+    reason="known gap (issue 5): the reward option over the learned block options does "
+    "not beat random block options (measured 0.0005-0.0008 vs 0.0015 reward/step; "
+    "success 8-13% vs 36%) with PPO up to 600k steps or CMA-ES; the paper reached 90-95%",
+    strict=False,
+)
+def test_pusher_reward_option_succeeds(pusher):
+    h, rep = pusher
+    assert all(rep["reward"]["passed"]), rep["reward"]
+    assert rep["success"]["success_rate_option"] >= 0.9, rep["success"]
