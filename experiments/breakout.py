@@ -62,16 +62,17 @@ def parser(description: str, default_out: str) -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------ rollouts
-def policy_rollout(env, env_params, key, h: hi.Hierarchy, option: int, num_steps: int) -> dict[str, np.ndarray]:
+def policy_rollout(env, env_params, key, h: hi.Hierarchy, option: int, num_steps: int,
+                   greedy: bool = False) -> dict[str, np.ndarray]:
     """Rendered frames, observations and rewards of holding top option
     ``option`` of ``h`` (a random primitive each step when ``h`` is empty)
-    for ``num_steps`` steps."""
-    frames, obs, r = _rollout_jit(env, env_params, key, h, jnp.int32(option), int(num_steps))
+    for ``num_steps`` steps (``greedy``: every level acts by argmax)."""
+    frames, obs, r = _rollout_jit(env, env_params, key, h, jnp.int32(option), int(num_steps), bool(greedy))
     return {"frames": np.asarray(frames), "obs": np.asarray(obs), "reward": np.asarray(r)}
 
 
-@partial(jax.jit, static_argnames=("env", "num_steps"))
-def _rollout_jit(env, env_params, key, h, option, num_steps):
+@partial(jax.jit, static_argnames=("env", "num_steps", "greedy"))
+def _rollout_jit(env, env_params, key, h, option, num_steps, greedy=False):
     key, k0 = jax.random.split(key)
     obs, state = env.reset(k0, env_params)
     hs = hi.init_hstate(h, obs)
@@ -80,7 +81,7 @@ def _rollout_jit(env, env_params, key, h, option, num_steps):
         obs, state, hs = c
         k_act, k_step = jax.random.split(k)
         if h.depth:
-            a, hs = hi.act(k_act, h, hs, obs, option)
+            a, hs = hi.act(k_act, h, hs, obs, option, greedy)
         else:
             a = jax.random.randint(k_act, (), 0, env.num_actions, dtype=jnp.int32)
         frame = env.render(state, env_params)
@@ -184,6 +185,11 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
         "score_metric": score_metric,
         "curve": [[int(f), float(s)] for f, s in result.curve],
         "stages": [{"name": s["name"], "frames": int(s["frames"]), "wall_s": float(s["wall_s"])} for s in result.stages],
+        "finished": bool(result.finished),
+        "reason": str(result.reason or ""),
+        "wall_s": round(float(wall_s), 1),
+        # Evaluation only (never read by the loop): learned objects vs ground truth.
+        "grading": list(grading),
     }
     (out / "results.json").write_text(json.dumps(res, indent=1))
     lines = [
@@ -232,11 +238,11 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     h = result.hierarchy
     opt = best_option(result)
     if h.depth:
-        sub = loop.score_options(env, env_params, k_test, h, test_games, test_steps)
+        sub = loop.score_options(env, env_params, k_test, h, test_games, test_steps, greedy=config.score_greedy)
         test_score = float(sub[opt])
     else:
         test_score = float(loop.score_options(env, env_params, k_test, h, test_games, test_steps, random_policy=True)[0])
-    roll = policy_rollout(env, env_params, k_gif, h, opt, 200 if args.quick else 600)
+    roll = policy_rollout(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
     viz.frames_to_gif(roll["frames"], out / "policy.gif")
     write_objects_picture(roll, result, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric)

@@ -75,6 +75,7 @@ __all__ = [
     "record",
     "score_options",
     "object_positions",
+    "load_hierarchy",
     "PERCEPTIONS",
 ]
 
@@ -110,7 +111,8 @@ class HyPEConfig:
         direction_threshold: px/frame velocity change counted as a
             changepoint of a target trajectory (proposal, perfect perception).
         eps_prox: Eq. (2) proximity (px) for object sources in proposal.
-        proposal: DP-GMM proposal config (Eq. 5).
+        proposal: DP-GMM proposal config (Eq. 5), or a tuple with one per
+            hierarchy level (the last one serves all deeper levels).
         reward_proposal: reward-object proposal (Sec. IV.A).
         evaluation: one ``hypejax.evaluation.EvaluationConfig`` per hierarchy
             level being learned (level 1, 2, ...; the last is reused); None =
@@ -120,6 +122,9 @@ class HyPEConfig:
         score_envs, score_steps: extrinsic score of each top option: one
             episode per env slot, capped at ``score_steps`` steps (frames
             counted).
+        score_greedy: every level acts by argmax when scoring (and in the
+            experiments' final test): the Breakout ball option was optimised
+            by CMA-ES as an argmax policy over greedy paddle options.
         frame_budget: stop before a stage once this many env frames are spent.
         max_iterations: most option sets tried (evaluations) in one run.
         max_stages: stop after this many stages in this call (None = no
@@ -144,6 +149,7 @@ class HyPEConfig:
     reward_threshold: float = 20.0
     score_envs: int = 8
     score_steps: int = 2000
+    score_greedy: bool = False
     frame_budget: int = 200_000
     max_iterations: int = 6
     max_stages: int | None = None
@@ -161,8 +167,17 @@ class HyPEConfig:
             raise ValueError(f"HyPEConfig.hold_mean must be >= 1 (steps), got {self.hold_mean!r}")
         if not isinstance(self.evaluation, tuple) or len(self.evaluation) < 1:
             raise ValueError("HyPEConfig.evaluation must be a non-empty tuple (one config per level)")
+        props = self.proposal if isinstance(self.proposal, tuple) else (self.proposal,)
+        if not props or not all(isinstance(p, prop.ProposalConfig) for p in props):
+            raise ValueError("HyPEConfig.proposal must be a ProposalConfig or a non-empty tuple of them (one per level)")
         if len(self.eps_f1_state) != 2:
             raise ValueError(f"HyPEConfig.eps_f1_state must be (primitive, object), got {self.eps_f1_state!r}")
+
+    def proposal_for(self, level: int) -> prop.ProposalConfig:
+        """ProposalConfig for the hypotheses of hierarchy level ``level`` (1-based)."""
+        if isinstance(self.proposal, prop.ProposalConfig):
+            return self.proposal
+        return self.proposal[min(level, len(self.proposal)) - 1]
 
     def evaluation_for(self, level: int):
         """EvaluationConfig for learning hierarchy level ``level`` (1-based)."""
@@ -180,30 +195,26 @@ class HyPEConfig:
         return _preset(env, perception, quick=False)
 
 
-def _eval_config(learner: str, quick: bool, level: int, name: str, eps_prox: float):
-    """EvaluationConfig presets (the evaluation module's defaults otherwise)."""
+def _eval_config(env: str, level: int, quick: bool, name: str, eps_prox: float | None = None):
+    """EvaluationConfig presets: the perfect-perception pipeline's
+    (``evaluation._breakout_defaults`` / ``_pusher_defaults``: level 1 is
+    their ``low``, level 2 their ``high``), with smaller budgets for
+    ``quick``. Level 1 over primitive actions drops the C factor (a held
+    action moves the object every step; C would reward only the first)."""
     ev = _evaluation()
-    base = ev.EvaluationConfig()
-    oenv = dataclasses.replace(base.option_env, eps_prox=eps_prox)
-    if learner == "ppo":
-        total = (12288 if level == 1 else 16384) if quick else (30_000 if level == 1 else 1_500_000)
-        ppo = dataclasses.replace(base.ppo, total_timesteps=total, lr=1e-3 if quick else base.ppo.lr)
-        return dataclasses.replace(
-            base, learner="ppo", ppo=ppo, option_env=oenv, name=name,
-            eval_envs=4 if quick else 8, eval_steps=100 if quick else 200,
-        )
-    es = dataclasses.replace(
-        base.es, population_size=10, num_generations=3 if quick else 30,
-        episodes_per_candidate=1 if quick else 4, episode_length=150 if quick else 300,
-    )
-    # Eq. (8) per env step: a ball meets the paddle at most about once per
-    # ~100 steps (up to the blocks and back), so a per-step threshold of the
-    # paddle's size (0.05) could never pass; 0.002 is a bounce per 500 steps
-    # more than random play.
-    return dataclasses.replace(
-        base, learner="es", es=es, option_env=oenv, name=name, eps_causal=0.002,
-        eval_envs=4 if quick else 8, eval_steps=200 if quick else 400,
-    )
+    d = ev._breakout_defaults() if env == "breakout" else ev._pusher_defaults()
+    cfg = d.low if level == 1 else d.high
+    oenv = cfg.option_env if eps_prox is None else dataclasses.replace(cfg.option_env, eps_prox=eps_prox)
+    cfg = dataclasses.replace(cfg, option_env=oenv, name=name)
+    if not quick:
+        return cfg
+    if cfg.learner == "ppo":
+        total = min(cfg.ppo.total_timesteps, 4096 if level == 1 else 16_384)
+        return dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_timesteps=total),
+                                   eval_envs=4, eval_steps=min(cfg.eval_steps, 100 if level == 1 else 200))
+    es = dataclasses.replace(cfg.es, num_generations=8, episodes_per_candidate=1, episode_length=300,
+                             max_frames=10_000)
+    return dataclasses.replace(cfg, es=es, eval_envs=4, eval_steps=300)
 
 
 def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
@@ -226,13 +237,28 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
             discovery_primitive=prim,
             discovery_object=obj,
             eps_prox=obj.eps_prox,
+            # The paddle's extractor is exact to a pixel, and the ball meets
+            # the paddle in the rows right above it: a mask taller than the
+            # paddle (2 rows) hides the very bounces the ball's discovery and
+            # proposal must see.
+            mask_size=(3, 9),
             # Ball bounces are rare: the quick run's few thousand frames give
             # ~25 of them, so its n_DPGMM is below the original's 15-20.
-            proposal=dataclasses.replace(prop.ProposalConfig(), min_count=8 if quick else 15),
-            evaluation=(_eval_config("ppo", quick, 1, "paddle-level", 8.0), _eval_config("es", quick, 2, "ball-level", obj.eps_prox)),
-            reward_threshold=20.0,
-            score_envs=4 if quick else 8,
-            score_steps=400 if quick else 4000,
+            # Level 2: one ball option, as the paper's. Of the DP-GMM's
+            # clusters the one with the highest lift is kept: a bounce off the
+            # paddle (the ball turns upward only there) rather than a ball
+            # turning at a side wall next to it, or an extractor's jitter.
+            proposal=(dataclasses.replace(prop.ProposalConfig(), min_count=8 if quick else 15),
+                      dataclasses.replace(prop.ProposalConfig(), min_count=8 if quick else 15,
+                                          rank="lift", max_hypotheses=1)),
+            evaluation=(_eval_config("breakout", 1, quick, "paddle-level"),
+                        _eval_config("breakout", 2, quick, "ball-level", obj.eps_prox)),
+            # Blocks in a score_steps game: random play ~1, a tracker 17-29.
+            reward_threshold=5.0 if quick else 10.0,
+            # Scoring an option costs score_envs x score_steps frames (counted).
+            score_envs=2 if not quick else 4,
+            score_greedy=True,
+            score_steps=400 if quick else 1000,
             frame_budget=60_000 if quick else 200_000,
             max_iterations=3 if quick else 6,
         )
@@ -249,7 +275,7 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
             eps_f1_state=(0.3, 0.02),
             eps_prox=8.0,
             proposal=dataclasses.replace(prop.ProposalConfig(), min_count=10 if quick else 15),
-            evaluation=(_eval_config("ppo", quick, 1, "level-1", 8.0), _eval_config("ppo", quick, 2, "level-2", 8.0)),
+            evaluation=(_eval_config("pusher", 1, quick, "level-1"), _eval_config("pusher", 2, quick, "level-2")),
             reward_threshold=0.5,
             score_envs=4 if quick else 32,
             score_steps=300,
@@ -630,27 +656,7 @@ class _Loop:
         last = dirs[-1]
         arrays, meta = checkpoint.load(last, expect_metadata={k: self.meta[k] for k in ("config_hash", "env", "key")})
         self.s = meta["state"]
-        # Objects and levels are rebuilt from their specs and arrays.
-        self.perceptions = [
-            _perception_from(o["perception"], _jaxify(arrays.get("objects", {}).get(str(i), {})))
-            for i, o in enumerate(self.s["objects"])
-        ]
-        h = hi.hierarchy(self.env.num_actions)
-        for i, spec in enumerate(self.s["levels"]):
-            a = arrays["levels"][str(i)]
-            hyps = prop.Hypotheses(
-                means=jnp.asarray(a["means"]), eps=jnp.asarray(a["eps"]), counts=jnp.asarray(a["counts"]),
-                reason=spec["hyp_reason"], diagnostics=tuple(tuple(x) for x in spec["hyp_diag"]),
-            )
-            src = self._object_perception(spec["source"])
-            tar = self._object_perception(spec["target"])
-            policy = _from_spec(spec["policy"])
-            lvl = hi.OptionSet(
-                source=src, target=tar, hypotheses=hyps, params=_restore_params(a["params"], policy, hyps.num),
-                policy=policy, num_actions=spec["num_actions"], **spec["static"],
-            )
-            h = h.add(lvl)
-        self.hier = h
+        self.perceptions, self.hier = _rebuild(self.s, arrays, self.env.num_actions)
         cand = arrays.get("candidate", {})
         self.candidate_params = _jaxify(cand) if self.s["candidate"] is not None else None
         hy = arrays.get("hyps", {})
@@ -871,9 +877,14 @@ class _Loop:
         # ball, a vision failure): Sec. III.B's "spurious changepoints".
         step = np.linalg.norm(np.diff(tar, axis=0, append=tar[-1:]), axis=-1)
         jump_max = (cfg.discovery_primitive if src_p.abstract else cfg.discovery_object).jump_max
-        e = e & (step <= jump_max)
+        # A changepoint is a change between two motions: the step before it
+        # must be a motion too (a target the extractor lost and found again
+        # "changes" its motion without any interaction).
+        prev_step = np.concatenate([[np.inf], step[:-1]])
+        motion = valid & np.concatenate([valid[1:], [False]]) & (step <= jump_max) & (prev_step <= jump_max)
+        e = e & motion
         seed = int(jax.random.randint(self.stage_key(), (), 0, 2**31 - 1))
-        hyps = prop.propose(None, tar, c, e, cfg.proposal, seed)
+        hyps = prop.propose(None, tar, c, e, cfg.proposal_for(self.hier.depth + 1), seed, valid=motion)
         self.hyps = hyps
         self.s["hypotheses"] = {"reason": hyps.reason, "diagnostics": [list(x) for x in hyps.diagnostics]}
         self.emit("proposal", source=src_name, target=cand["name"], num=hyps.num,
@@ -949,13 +960,13 @@ class _Loop:
                 "name": cand["name"], "source": src_name, "target": cand["name"], "num_actions": oset.num_actions,
                 "policy": _to_spec(oset.policy),
                 "static": {"duration": oset.duration, "interrupt": oset.interrupt, "pos_scale": oset.pos_scale,
-                           "vel_scale": oset.vel_scale, "name": oset.name},
+                           "vel_scale": oset.vel_scale, "rel_scale": oset.rel_scale, "name": oset.name},
                 "hyp_reason": oset.hypotheses.reason,
                 "hyp_diag": [list(x) for x in oset.hypotheses.diagnostics],
             })
             # Does an option of the new top level earn high extrinsic reward?
             sc = score_options(self.env, self.env_params, jax.random.fold_in(self.stage_key(), 1), self.hier,
-                               cfg.score_envs, cfg.score_steps)
+                               cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
             score_frames = self.hier.num_top * cfg.score_envs * cfg.score_steps
             self.charge("score", score_frames)
             best = float(sc.max())
@@ -1027,6 +1038,64 @@ class _Loop:
             reason=self.s["reason"],
             data=self.data if self.data_chunks else {},
         )
+
+
+def _rebuild(s: dict, arrays: dict, num_actions: int) -> tuple[list, hi.Hierarchy]:
+    """Objects' perceptions and the hierarchy from a checkpoint's JSON state
+    ``s`` and its arrays (specs name only classes of this project)."""
+    perceptions = [
+        _perception_from(o["perception"], _jaxify(arrays.get("objects", {}).get(str(i), {})))
+        for i, o in enumerate(s["objects"])
+    ]
+
+    def obj(name: str) -> hi.Perception:
+        if name == "actions":
+            return hi.primitive_actions()
+        for o, p in zip(s["objects"], perceptions):
+            if o["name"] == name:
+                return p
+        raise checkpoint.CheckpointError(f"checkpoint level refers to unknown object {name!r}")
+
+    h = hi.hierarchy(num_actions)
+    for i, spec in enumerate(s["levels"]):
+        a = arrays["levels"][str(i)]
+        hyps = prop.Hypotheses(
+            means=jnp.asarray(a["means"]), eps=jnp.asarray(a["eps"]), counts=jnp.asarray(a["counts"]),
+            reason=spec["hyp_reason"], diagnostics=tuple(tuple(x) for x in spec["hyp_diag"]),
+        )
+        policy = _from_spec(spec["policy"])
+        lvl = hi.OptionSet(
+            source=obj(spec["source"]), target=obj(spec["target"]), hypotheses=hyps,
+            params=_restore_params(a["params"], policy, hyps.num),
+            policy=policy, num_actions=spec["num_actions"], **spec["static"],
+        )
+        h = h.add(lvl)
+    return perceptions, h
+
+
+def load_hierarchy(run_dir: str | Path) -> tuple[hi.Hierarchy, list[dict]]:
+    """The hierarchy a run left in ``run_dir/hierarchy`` (written by :func:`run`
+    after every call): ``(hierarchy, objects)``, where ``objects`` are dicts
+    ``name``, ``source``, ``level``, ``f1`` and ``perception`` (the object's
+    extractor as a :class:`hypejax.hierarchy.Perception`). Validated like a
+    stage checkpoint; raises ``CheckpointError`` on a missing or corrupted one.
+    """
+    d = Path(run_dir) / "hierarchy"
+    if not d.exists():
+        raise checkpoint.CheckpointError(f"no hierarchy checkpoint in {run_dir} (expected {d})")
+    arrays, meta = checkpoint.load(d)
+    s = meta["state"]
+    env_name = meta["env"]
+    env, _ = make(env_name[: -len("-state")] if env_name.endswith("-state") and env_name not in _ENV_NAMES() else env_name)
+    perceptions, h = _rebuild(s, arrays, env.num_actions)
+    objects = [dict(o, perception=p) for o, p in zip(s["objects"], perceptions)]
+    return h, objects
+
+
+def _ENV_NAMES() -> tuple:
+    from envs.core import registered
+
+    return tuple(registered())
 
 
 def _restore_params(arrays: dict, policy: nn.Module, num_options: int) -> Any:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
@@ -79,3 +80,22 @@ def test_quick_preset_to_the_end(tmp_path, mod, env_key):
     recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert recs[-1]["event"] == "finished"
     assert res["frames"] <= 2 * 80_000
+
+
+@pytest.mark.slow
+def test_full_breakout_loop_finds_paddle_then_ball_and_beats_flat_baselines(tmp_path):
+    """The full (non-quick) loop from pixels, seed 0: its first object is the
+    paddle and its second the ball (graded against ground truth by this test
+    only), and its final policy scores above random play and flat PPO on
+    pixels given the frames the loop used."""
+    from experiments import baselines
+
+    res = breakout.main(["--out", str(tmp_path / "bo"), "--seed", "0", "--quiet", "--test-games", "8"])
+    grading = res["grading"]
+    assert [g["matches"] for g in grading[:2]] == ["paddle", "ball"], grading
+    assert all(g["within_2px"] >= 0.8 for g in grading[:2]), grading
+    assert res["finished"], res["reason"]
+    cfg = baselines.BaselineConfig(budget=res["frames"], test_games=8, test_steps=20_000)
+    flat = {m: baselines.run_baseline(m, "breakout", jax.random.PRNGKey(0), cfg)["score"]
+            for m in ("random", "ppo-pixels")}
+    assert res["score"] > 2 * max(flat.values()) and res["score"] >= 10, (res["score"], flat)

@@ -217,3 +217,21 @@ def test_pixel_loop_never_reads_ground_truth(monkeypatch, tmp_path):
     r2 = loop.run(env, dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(0), run_dir=d2, resume=True,
                   verbose=False)
     assert decisions(r2.log) == decisions(r.log)
+
+
+def test_load_hierarchy_of_a_run(short, tmp_path):
+    d, r = short
+    h, objects = loop.load_hierarchy(d)
+    assert h.depth == r.hierarchy.depth and h.num_primitives == r.hierarchy.num_primitives
+    assert [o["name"] for o in objects] == [o["name"] for o in r.objects]
+    with pytest.raises(checkpoint.CheckpointError, match="no hierarchy"):
+        loop.load_hierarchy(tmp_path)
+
+
+@pytest.mark.slow
+def test_load_hierarchy_restores_levels(uninterrupted):
+    d, r = uninterrupted
+    h, objects = loop.load_hierarchy(d)
+    assert h.depth == r.hierarchy.depth == 1 and objects[0]["name"] == "s0"
+    for a, b in zip(jax.tree.leaves(h), jax.tree.leaves(r.hierarchy)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
