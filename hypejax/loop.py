@@ -127,6 +127,11 @@ class HyPEConfig:
             by CMA-ES as an argmax policy over greedy paddle options.
         frame_budget: stop before a stage once this many env frames are spent.
         max_iterations: most option sets tried (evaluations) in one run.
+        max_retries: when every source has been tried since the last
+            addition without a new confirmed object, record ``record_frames``
+            more frames with the current hierarchy and start discovery again
+            from the primitive actions (Alg. 1 repeats until reward), at most
+            this many times; 0 = stop there.
         max_stages: stop after this many stages in this call (None = no
             limit). Not part of the config hash: a run stopped by it resumes.
     """
@@ -152,6 +157,7 @@ class HyPEConfig:
     score_greedy: bool = False
     frame_budget: int = 200_000
     max_iterations: int = 6
+    max_retries: int = 0
     max_stages: int | None = None
 
     def __post_init__(self) -> None:
@@ -161,6 +167,8 @@ class HyPEConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"HyPEConfig.{name} must be a positive int, got {v!r}")
+        if not isinstance(self.max_retries, (int, np.integer)) or isinstance(self.max_retries, bool) or self.max_retries < 0:
+            raise ValueError(f"HyPEConfig.max_retries must be an int >= 0, got {self.max_retries!r}")
         if self.max_stages is not None and (not isinstance(self.max_stages, int) or self.max_stages < 0):
             raise ValueError(f"HyPEConfig.max_stages must be None or an int >= 0, got {self.max_stages!r}")
         if not (self.hold_mean >= 1):
@@ -261,6 +269,9 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
             score_steps=400 if quick else 1000,
             frame_budget=60_000 if quick else 200_000,
             max_iterations=3 if quick else 6,
+            # A ball extractor that jitters can fail its option's Eq. (8):
+            # more data and a new search usually give a better one.
+            max_retries=0 if quick else 2,
         )
     if env == "pusher":
         perception = perception or "state"
@@ -761,8 +772,19 @@ class _Loop:
         self.s["hypotheses"] = None
         self.hyps = None
         if self.s["source_ptr"] >= len(self.sources()):
-            self.emit("sources_exhausted", why=why, objects=[o["name"] for o in self.s["objects"]])
-            self.finish("no source yields a new confirmed object (all sources tried after the last addition)")
+            retries = int(self.s.get("retries", 0))
+            self.emit("sources_exhausted", why=why, objects=[o["name"] for o in self.s["objects"]],
+                      retries=retries, max_retries=self.config.max_retries)
+            if retries < self.config.max_retries:
+                # More data can turn a failed discovery or hypothesis around
+                # (more interactions, a better extractor): record with the
+                # current options and go round again.
+                self.s["retries"] = retries + 1
+                self.say(f"every source tried without a new object: recording more data "
+                         f"(retry {retries + 1} of {self.config.max_retries})")
+                self.s["phase"] = "record"
+            else:
+                self.finish("no source yields a new confirmed object (all sources tried after the last addition)")
         else:
             self.s["phase"] = "discover"
 

@@ -235,3 +235,22 @@ def test_load_hierarchy_restores_levels(uninterrupted):
     assert h.depth == r.hierarchy.depth == 1 and objects[0]["name"] == "s0"
     for a, b in zip(jax.tree.leaves(h), jax.tree.leaves(r.hierarchy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("retries", [0, 1])
+def test_exhausted_sources_record_more_data_and_retry(tmp_path, retries):
+    # An Eq. (4) threshold above any F1: every discovery fails.
+    cfg = tiny_pusher(eps_f1_state=(2.0, 2.0), max_retries=retries)
+    r = loop.run("Pusher", cfg, jax.random.PRNGKey(0), run_dir=tmp_path, verbose=False)
+    names = [s["name"] for s in r.stages]
+    assert names == ["random", "discover_actions"] + ["record", "discover_actions"] * retries
+    assert r.finished and not r.success and "no source" in r.reason
+    ex = [x for x in r.log if x["event"] == "sources_exhausted"]
+    assert [x["retries"] for x in ex] == list(range(retries + 1))
+    assert r.ledger.get("record", 0) == retries * cfg.record_frames
+    assert len(r.data["actions"]) == cfg.random_frames + retries * cfg.record_frames
+
+
+def test_max_retries_is_validated():
+    with pytest.raises(ValueError, match="max_retries"):
+        tiny_pusher(max_retries=-1)
