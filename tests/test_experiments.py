@@ -72,10 +72,11 @@ def test_cli_rejects_bad_perception(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mod,env_key", [(breakout, "breakout"), (pusher, "pusher")])
-def test_quick_preset_to_the_end(tmp_path, mod, env_key):
+@pytest.mark.parametrize("mod,env_key,extra", [(breakout, "breakout", []), (pusher, "pusher", []),
+                                               (pusher, "pusher", ["--perception", "pixels"])])
+def test_quick_preset_to_the_end(tmp_path, mod, env_key, extra):
     out = tmp_path / env_key
-    res = mod.main(["--quick", "--out", str(out), "--quiet"])
+    res = mod.main(["--quick", "--out", str(out), "--quiet", *extra])
     check_artifacts(out, env_key, mod.SCORE_METRIC)
     recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert recs[-1]["event"] == "finished"
@@ -86,8 +87,10 @@ def test_quick_preset_to_the_end(tmp_path, mod, env_key):
 def test_full_breakout_loop_finds_paddle_then_ball_and_beats_flat_baselines(tmp_path):
     """The full (non-quick) loop from pixels, seed 0: its first object is the
     paddle and its second the ball (graded against ground truth by this test
-    only), and its final policy scores above random play and flat PPO on
-    pixels given the frames the loop used."""
+    only), and its final policy scores above random play and flat PPO given
+    the frames the loop used. Flat PPO here sees the true state (positions
+    and velocities): a stronger baseline than PPO on pixels, and far cheaper
+    on this CPU (PPO on pixels: experiments.baselines, RESULTS.md)."""
     from experiments import baselines
 
     res = breakout.main(["--out", str(tmp_path / "bo"), "--seed", "0", "--quiet", "--test-games", "8"])
@@ -97,5 +100,5 @@ def test_full_breakout_loop_finds_paddle_then_ball_and_beats_flat_baselines(tmp_
     assert res["finished"], res["reason"]
     cfg = baselines.BaselineConfig(budget=res["frames"], test_games=8, test_steps=20_000)
     flat = {m: baselines.run_baseline(m, "breakout", jax.random.PRNGKey(0), cfg)["score"]
-            for m in ("random", "ppo-pixels")}
+            for m in ("random", "ppo-state")}
     assert res["score"] > 2 * max(flat.values()) and res["score"] >= 10, (res["score"], flat)
