@@ -32,8 +32,9 @@ simulated for learning. PPO: ``num_updates * num_envs * num_steps``. CMA-ES:
 hypejax.es_policy's ``experienced_steps``: the steps of every candidate's *and*
 the distribution mean's games up to each game's end (the fixed-length scan
 simulates the rest, which is not experience; the paper also counted the
-frames of played games). Random: the frames of its test games. Test
-games are never counted.
+frames of played games); generations run until ``budget`` frames of that
+experience are spent, so the last one can overshoot it. Random: the frames
+of its test games. Test games are never counted.
 
 Curves: PPO: the mean return of training episodes finished in each update
 (sampled actions). CMA-ES: each generation's score of the distribution mean
@@ -46,7 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -414,21 +415,29 @@ def run_ppo(env: str, key: jax.Array, config: BaselineConfig, pixels: bool, seed
                    test_games=config.test_games)
 
 
+# Upper bound on CMA-ES generations (their metrics are preallocated).
+MAX_ES_GENERATIONS = 2000
+
+
 def run_cmaes(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
     """The paper's "Base": CMA-ES over an MLP on true paddle/ball features."""
     t0 = time.perf_counter()
     e, p = _state_env(env, config.test_steps, features=True)
     es = config.es
-    per_gen = (es.population_size + int(es.eval_mean)) * es.episodes_per_candidate * es.episode_length
-    gens = max(1, config.budget // per_gen)
-    es = ESConfig(**{**es.__dict__, "num_generations": int(gens)})
+    # The budget is experience (steps up to each game's end): generations run
+    # until it is spent (ESConfig.max_frames). A generation plays at least one
+    # step per game, which bounds how many can run.
+    games_per_gen = (es.population_size + int(es.eval_mean)) * es.episodes_per_candidate
+    max_gens = int(min(max(1, config.budget // games_per_gen), MAX_ES_GENERATIONS))
+    es = ESConfig(**{**es.__dict__, "num_generations": max_gens, "max_frames": int(config.budget)})
     k_train, k_test = jax.random.split(key)
     out = jax.jit(make_es_train(es, e, p))(k_train)
     check_finite(out, f"cmaes on {env}")
     m = jax.tree.map(np.asarray, out.metrics)
-    # Experience: steps up to each game's end (the scan simulates the rest).
-    frames = np.cumsum(m["experienced_steps"].astype(np.int64))
-    score_curve = m["center_fitness"] if es.eval_mean else m["best_fitness"]
+    ran = m["active"].astype(bool)
+    gens = int(ran.sum())
+    frames = np.cumsum(m["experienced_steps"][ran].astype(np.int64))
+    score_curve = (m["center_fitness"] if es.eval_mean else m["best_fitness"])[ran]
     curve = list(zip(frames, score_curve))
     # The test policy is the search mean (greedy); best_params was selected on
     # the same noisy training games and is optimistic.
@@ -528,13 +537,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="CPU smoke-test sizes")
     ap.add_argument("--out", type=Path, default=Path("runs/baselines"))
+    ap.add_argument("--test-steps", type=int, default=None,
+                    help="step cap of a game, in training and test (default: Breakout 20000, as "
+                         "experiments.breakout's test; Pusher 5000, its episodes end at 300)")
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
     if args.budget is not None and args.budget < 1:
         ap.error("--budget must be >= 1")
+    if args.test_steps is not None and args.test_steps < 1:
+        ap.error("--test-steps must be >= 1")
     config = quick_config(args.budget) if args.quick else BaselineConfig(
-        budget=args.budget or BaselineConfig().budget)
+        budget=args.budget or BaselineConfig().budget,
+        test_steps=args.test_steps or (20_000 if args.env == "breakout" else 5_000))
+    if args.quick and args.test_steps:
+        config = replace(config, test_steps=args.test_steps)
     results = []
     for seed in range(args.seeds):
         for method in args.methods:
