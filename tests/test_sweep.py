@@ -151,15 +151,21 @@ _SHARDED_SCRIPT = textwrap.dedent(
     leaves_s = jax.tree.leaves(sharded)
     leaves_p = jax.tree.leaves(plain)
     max_loop_err = max(
-        float(np.max(np.abs(np.asarray(a)[h, s] - np.asarray(b))))
+        float(np.max(np.abs(np.asarray(a, np.float64)[h, s] - np.asarray(b, np.float64))))
         for h in range(3) for s in range(2)
         for a, b in zip(leaves_s, jax.tree.leaves(loop[h][s]))
     )
     print("RESULT" + json.dumps({
         "devices": len(jax.devices()),
         "out_devices": len(sharded.metrics["mean_return"].sharding.device_set),
-        "identical": all(np.array_equal(np.asarray(a), np.asarray(b))
-                         for a, b in zip(leaves_s, leaves_p)),
+        # Counts, flags and steps: exactly equal.
+        "discrete_identical": all(np.array_equal(np.asarray(a), np.asarray(b))
+                                  for a, b in zip(leaves_s, leaves_p)
+                                  if not np.issubdtype(np.asarray(a).dtype, np.floating)),
+        # Relative to 1 + |value|: losses can be O(100).
+        "max_plain_err": max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+                                          / (1.0 + np.abs(np.asarray(b, np.float64)))))
+                             for a, b in zip(leaves_s, leaves_p)),
         "shape": list(sharded.metrics["mean_return"].shape),
         "param_shape": list(jax.tree.leaves(sharded.params)[0].shape[:2]),
         "max_loop_err": max_loop_err,
@@ -179,7 +185,11 @@ def test_sweep_sharded_over_4_devices_equals_unsharded():
     line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT")][-1]
     res = json.loads(line[len("RESULT"):])
     assert res["devices"] == 4 and res["out_devices"] == 4
-    assert res["identical"], "sharded sweep differs from the unsharded one"
+    # Each device runs a 2-run slice of the padded batch, the unsharded call
+    # all 6 at once: XLA fuses and vectorises them differently, so float
+    # results agree to float32 rounding (measured 1e-6), not to the bit.
+    assert res["discrete_identical"], "sharded sweep's counts differ from the unsharded one"
+    assert res["max_plain_err"] < 1e-5, res["max_plain_err"]
     assert res["shape"] == [3, 2, 2]  # [H, S, num_updates]
     assert res["param_shape"][:2] == [3, 2]
     assert res["finite"]
@@ -206,7 +216,7 @@ def test_experiment_sweep_cli_writes_table_and_plot(tmp_path):
         exp.build_stage("ppo-mars")
 
 
-@pytest.mark.slow  # NOT YET RUN: the gripper OptionEnv compiled for >4 min here
+@pytest.mark.slow  # the gripper OptionEnv compiles for minutes on the loaded 2-core box
 def test_gripper_option_sweep_learns():
     from experiments import sweep as exp
 
@@ -214,5 +224,8 @@ def test_gripper_option_sweep_learns():
                     num_minibatches=4)
     res = exp.run_sweep("gripper-option", cfg, {"lr": [1e-3], "ent_coef": [0.0]}, seeds=2)
     curve = np.asarray(res["curves"][0], float)
-    first, last = np.nanmean(curve[:3]), np.nanmean(curve[-3:])
-    assert last > first + 1.0, (first, last)
+    # Updates in which no option episode ended have no return (NaN).
+    done = curve[np.isfinite(curve)]
+    assert done.size >= 6, curve
+    first, last = done[:3].mean(), done[-3:].mean()
+    assert last > first + 1.0, (first, last, curve)
