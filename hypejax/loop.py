@@ -694,14 +694,6 @@ class _Loop:
         self.say(f"resumed after stage {last.name} ({self.total_frames()} frames so far)")
         return True
 
-    def _object_perception(self, name: str) -> hi.Perception:
-        if name == "actions":
-            return hi.primitive_actions()
-        for o, p in zip(self.s["objects"], self.perceptions):
-            if o["name"] == name:
-                return p
-        raise checkpoint.CheckpointError(f"checkpoint level refers to unknown object {name!r}")
-
     # ----------------------------------------------------------- stages
     def stage_key(self) -> jax.Array:
         return jax.random.fold_in(self.key, self.s["stage"])
@@ -1108,13 +1100,16 @@ def load_hierarchy(run_dir: str | Path) -> tuple[hi.Hierarchy, list[dict]]:
     arrays, meta = checkpoint.load(d)
     s = meta["state"]
     env_name = meta["env"]
-    env, _ = make(env_name[: -len("-state")] if env_name.endswith("-state") and env_name not in _ENV_NAMES() else env_name)
+    if env_name.endswith("-state") and env_name not in _registered_envs():
+        # The loop's tag for perfect perception ("Pusher-state"), not an env id.
+        env_name = env_name[: -len("-state")]
+    env, _ = make(env_name)
     perceptions, h = _rebuild(s, arrays, env.num_actions)
     objects = [dict(o, perception=p) for o, p in zip(s["objects"], perceptions)]
     return h, objects
 
 
-def _ENV_NAMES() -> tuple:
+def _registered_envs() -> tuple:
     from envs.core import registered
 
     return tuple(registered())
