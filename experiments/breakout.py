@@ -185,6 +185,9 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
         "score_metric": score_metric,
         "curve": [[int(f), float(s)] for f, s in result.curve],
         "stages": [{"name": s["name"], "frames": int(s["frames"]), "wall_s": float(s["wall_s"])} for s in result.stages],
+        "levels": [dict(l, num_options=int(lvl.num_options),
+                        hypotheses=np.asarray(lvl.hypotheses.means).round(3).tolist())
+                   for l, lvl in zip(result.levels, result.hierarchy.levels)],
         "finished": bool(result.finished),
         "reason": str(result.reason or ""),
         "wall_s": round(float(wall_s), 1),
@@ -207,9 +210,9 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
     ]
     lines += [f"| {s['name']} | {s['frames']} | {s['wall_s']:.1f} |" for s in result.stages]
     lines += ["", "## Hierarchy", "", "| level | object | source | options | hypotheses (px/step) |", "|---|---|---|---|---|"]
-    for i, lvl in enumerate(result.hierarchy.levels):
-        o = result.objects[i]
-        lines.append(f"| {i + 1} | {o['name']} | {o['source']} | {lvl.num_options} | "
+    for i, (lvl, spec) in enumerate(zip(result.hierarchy.levels, result.levels)):
+        obj = spec["name"] if spec["kind"] != "reward" else f"reward (near {spec['target']})"
+        lines.append(f"| {i + 1} | {obj} | {spec['source']} | {lvl.num_options} | "
                      f"{np.asarray(lvl.hypotheses.means).round(2).tolist()} |")
     if grading:
         lines += ["", "## Evaluation against ground truth (not used by the loop)", "",

@@ -22,9 +22,10 @@ most frames any run used and the best curve score. The final test score
 (mean +- std over runs) is shown next to it, since a curve is a train-time
 measure (the paper's 244 is a test score).
 
-Table I (Pusher): steps of each HyPE stage, matched by stage name (a stage
-whose name contains "random", "gripper", "block" or "reward"; mean over
-runs), and the success rate; baselines are listed with their success rate and
+Table I (Pusher): steps of each HyPE iteration (loop runs: per added level,
+every stage since the previous addition, see :func:`iteration_frames`;
+otherwise a stage whose name contains "random", "gripper", "block" or
+"reward"; mean over runs), and the success rate; baselines are listed with their success rate and
 frames. Rows without data say "not run".
 """
 
@@ -165,9 +166,54 @@ def breakout_table(results: list[dict], target: float = BREAKOUT_TARGET) -> str:
     return "\n".join(lines) + "\n"
 
 
+# The paper's pusher chain, level by level (gripper, block, then the reward).
+_PUSHER_LEVEL_ROWS = ("Gripper", "Block")
+
+
+def iteration_frames(result: dict) -> dict[str, int] | None:
+    """Frames of each HyPE iteration of a loop run (``results.json`` with
+    ``levels``): the random stage, then per added level every stage since the
+    previous level was added, up to its own (last) ``evaluate_<name>`` stage:
+    data, discovery, proposal, failed branches, learning, causal test and
+    scoring. Rows are named as the paper's Table I (level 1 "Gripper", 2
+    "Block", a reward level "Reward"); None without ``levels``."""
+    levels = result.get("levels")
+    if not levels:
+        return None
+    stages = result.get("stages") or []
+    names = [str(st["name"]) for st in stages]
+    close = [None] * len(levels)
+    end = len(stages)
+    for i in reversed(range(len(levels))):
+        want = f"evaluate_{levels[i]['name']}"
+        hits = [j for j in range(end) if names[j] == want]
+        if not hits:
+            return None
+        close[i] = end = hits[-1]
+    out: dict[str, int] = {}
+    start = 0
+    for i, lvl in enumerate(levels):
+        row = "Reward" if lvl.get("kind") == "reward" else (
+            _PUSHER_LEVEL_ROWS[i] if i < len(_PUSHER_LEVEL_ROWS) else f"Level {i + 1}")
+        frames = 0
+        for j in range(start, close[i] + 1):
+            if names[j] == "random":
+                out["Random"] = int(stages[j]["frames"])
+            else:
+                frames += int(stages[j]["frames"])
+        out[row] = frames
+        start = close[i] + 1
+    return out
+
+
 def _stage_frames(runs: list[dict], stage: str) -> str:
     vals = []
     for r in runs:
+        it = iteration_frames(r)
+        if it is not None:
+            if stage in it:
+                vals.append(float(it[stage]))
+            continue
         for st in r.get("stages") or []:
             if stage.lower() in str(st["name"]).lower():
                 vals.append(float(st["frames"]))

@@ -681,13 +681,25 @@ def _pusher_defaults() -> PipelineConfig:
     # rate and under eps_causal.
     high = EvaluationConfig(
         learner="ppo",
-        ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=400_000, lr=1e-3,
+        # 800k steps: at 400k one head in a few never sees its first push and
+        # stays at zero (seed 1: "down" 0.0015 pushes/step; 800k: all four
+        # 0.17-0.24). gamma 0.95 rather than 0.99: options that push at once
+        # compose better under a chooser of block options (seed 1, a chooser
+        # by the block-target offset: 87% success vs 80%).
+        ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=800_000, lr=1e-3,
                       ent_coef=0.01, gamma=0.95),
         # Gripper (8 px) and block (6 px) centres are 7 px apart when they
         # touch, and the gripper moves 3 px within the step that pushes.
         option_env=OptionEnvConfig(switch_every=50, eps_prox=10.0, use_changepoint=False,
                                    rel_scale=10.0),
         eps_causal=0.02, eval_envs=16, eval_steps=300, embed_dim=256, name="block",
+        # An MLP, not Eq. (7)'s mean embedding: the pooled embedding cannot
+        # tell the gripper-block offset row (/10 px) from the position rows
+        # (/84 px) when the gripper is next to the block, the very moment a
+        # push is decided. Seed 0, 400k steps (2026-12-15): 0.24-0.29 pushes
+        # per step vs 0.05-0.14, and a block-target chooser over the options
+        # succeeds in 94% of episodes vs 28%.
+        network="mlp", mlp_hidden=(128, 128),
     )
     # Random gripper options move the block on only ~1.5% of frames, so the
     # block proposal needs ~100k frames for ~80 pushes per direction.
@@ -696,8 +708,10 @@ def _pusher_defaults() -> PipelineConfig:
     # the target; its policy sees block and target.
     reward = EvaluationConfig(
         learner="ppo",
+        # gamma 0.995: a success can be ~100 steps of pushes away (seed 0,
+        # over the MLP block options: 97% success vs 86% with 0.98).
         ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=200_000, lr=1e-3,
-                      ent_coef=0.01, gamma=0.98),
+                      ent_coef=0.01, gamma=0.995),
         option_env=OptionEnvConfig(switch_every=300, eps_prox=12.0, rel_scale=10.0,
                                    reward_source="extrinsic"),
         eps_causal=0.001, eval_envs=16, eval_steps=600, embed_dim=256, name="reward",

@@ -111,9 +111,24 @@ class HyPEConfig:
         direction_threshold: px/frame velocity change counted as a
             changepoint of a target trajectory (proposal, perfect perception).
         eps_prox: Eq. (2) proximity (px) for object sources in proposal.
+        null_tol: object sources only: interactions after which the target
+            moved less than this (px) are left out of the proposal, and a
+            hypothesis with a smaller displacement is dropped. A changepoint
+            into rest ends an effect (the pusher's block stops when the
+            gripper stops pushing), and "stays where it is" is what the
+            target does without the source. 0 = keep all.
         proposal: DP-GMM proposal config (Eq. 5), or a tuple with one per
             hierarchy level (the last one serves all deeper levels).
         reward_proposal: reward-object proposal (Sec. IV.A).
+        reward_evaluation: the reward object (Sec. IV.A), an
+            ``EvaluationConfig`` with ``option_env.reward_source="extrinsic"``:
+            after the data recorded with a new level's options, is the
+            proximity of that level's object to another object correlated
+            with changepoints of the extrinsic reward? If so, an option set
+            over the new level, rewarded by those reward changes, is learned
+            and tested like any other (Eq. 8) and joins H as the top level.
+            None: no reward stage (Breakout: the ball's options earn the
+            reward themselves).
         evaluation: one ``hypejax.evaluation.EvaluationConfig`` per hierarchy
             level being learned (level 1, 2, ...; the last is reused); None =
             that module's default.
@@ -149,7 +164,9 @@ class HyPEConfig:
     direction_threshold: float = 0.5
     eps_prox: float = 10.0
     proposal: prop.ProposalConfig = prop.ProposalConfig()
+    null_tol: float = 0.0
     reward_proposal: prop.RewardProposalConfig = prop.RewardProposalConfig()
+    reward_evaluation: Any = None
     evaluation: tuple = (None,)
     reward_threshold: float = 20.0
     score_envs: int = 8
@@ -180,6 +197,17 @@ class HyPEConfig:
             raise ValueError("HyPEConfig.proposal must be a ProposalConfig or a non-empty tuple of them (one per level)")
         if len(self.eps_f1_state) != 2:
             raise ValueError(f"HyPEConfig.eps_f1_state must be (primitive, object), got {self.eps_f1_state!r}")
+        if not (self.null_tol >= 0):
+            raise ValueError(f"HyPEConfig.null_tol must be >= 0 (px), got {self.null_tol!r}")
+        if self.reward_evaluation is not None:
+            ev = _evaluation()
+            if not isinstance(self.reward_evaluation, ev.EvaluationConfig):
+                raise TypeError("HyPEConfig.reward_evaluation must be an EvaluationConfig or None, "
+                                f"got {type(self.reward_evaluation).__name__}")
+            if self.reward_evaluation.option_env.reward_source != "extrinsic":
+                raise ValueError("HyPEConfig.reward_evaluation must reward the extrinsic reward's changes "
+                                 "(option_env.reward_source='extrinsic'), got "
+                                 f"{self.reward_evaluation.option_env.reward_source!r}")
 
     def proposal_for(self, level: int) -> prop.ProposalConfig:
         """ProposalConfig for the hypotheses of hierarchy level ``level`` (1-based)."""
@@ -223,6 +251,17 @@ def _eval_config(env: str, level: int, quick: bool, name: str, eps_prox: float |
     es = dataclasses.replace(cfg.es, num_generations=8, episodes_per_candidate=1, episode_length=300,
                              max_frames=10_000)
     return dataclasses.replace(cfg, es=es, eval_envs=4, eval_steps=300)
+
+
+def _reward_eval_config(quick: bool):
+    """The pusher's reward option set (Sec. IV.A): the perfect-perception
+    pipeline's (``evaluation._pusher_defaults().reward``); ``quick`` shrinks
+    its budget to exercise the stage, not to pass it."""
+    cfg = _evaluation()._pusher_defaults().reward
+    if not quick:
+        return cfg
+    return dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_timesteps=8192, num_envs=8, num_steps=32),
+                               eval_envs=4, eval_steps=300)
 
 
 def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
@@ -280,14 +319,25 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
             perception=perception,
             random_frames=1000 if quick else 2000,
             hold_mean=3.0,
-            record_frames=2000 if quick else 10_000,
+            record_frames=2000 if quick else 100_000,
             discovery_primitive=dataclasses.replace(disc.PADDLE_SEARCH, generations=20 if quick else 40),
             discovery_object=dataclasses.replace(disc.BALL_SEARCH, generations=20 if quick else 60),
             eps_f1_state=(0.3, 0.02),
             eps_prox=8.0,
-            proposal=dataclasses.replace(prop.ProposalConfig(), min_count=10 if quick else 15),
+            # Level 2 (the block): the changepoints of a push start see the
+            # full 3 px step, but a push that starts mid-step moves the block
+            # 1-2 px; a 1.5 px tolerance lets those count towards B_k too
+            # (as the pipeline's CHAMP-based clusters do, eps ~1.4 px).
+            proposal=(dataclasses.replace(prop.ProposalConfig(), min_count=10 if quick else 15),
+                      dataclasses.replace(prop.ProposalConfig(), min_count=10 if quick else 15, eps_floor=1.5)),
             evaluation=(_eval_config("pusher", 1, quick, "level-1"), _eval_config("pusher", 2, quick, "level-2")),
-            reward_threshold=0.5,
+            # The block stops when the gripper stops pushing: that changepoint
+            # into rest is no hypothesis (1 px: pushes move it 3 px/step).
+            null_tol=1.0,
+            reward_evaluation=_reward_eval_config(quick),
+            # Success rate: the paper's 90-95%. A single block option held
+            # throughout ("push up") already succeeds in ~60% of episodes.
+            reward_threshold=0.5 if quick else 0.9,
             score_envs=4 if quick else 32,
             score_steps=300,
             frame_budget=80_000 if quick else 5_000_000,
@@ -566,6 +616,9 @@ class HyPEResult:
         stopped by ``max_stages``; ``success``: an option reached
         ``reward_threshold``; ``reason``: why it ended.
     data: the final D (numpy: obs, actions, options, done, reward).
+    levels: per level of ``hierarchy`` a dict ``name``, ``source``,
+        ``target`` (object names; a reward level's target is the object the
+        source is brought to) and ``kind`` (``"object"`` or ``"reward"``).
     """
 
     hierarchy: hi.Hierarchy
@@ -580,6 +633,7 @@ class HyPEResult:
     success: bool
     reason: str
     data: dict
+    levels: list = dataclasses.field(default_factory=list)
 
 
 # ------------------------------------------------------------ the loop
@@ -710,7 +764,7 @@ class _Loop:
         """Run one stage; returns its name."""
         cfg = self.config
         phase = self.s["phase"]
-        if phase in ("discover", "evaluate", "record") and self.total_frames() >= cfg.frame_budget:
+        if phase in ("discover", "reward", "evaluate", "record") and self.total_frames() >= cfg.frame_budget:
             self.finish(f"frame budget spent ({self.total_frames()} >= {cfg.frame_budget})")
             return "budget"
         return getattr(self, f"_stage_{phase}")()
@@ -764,21 +818,31 @@ class _Loop:
         self.s["hypotheses"] = None
         self.hyps = None
         if self.s["source_ptr"] >= len(self.sources()):
-            retries = int(self.s.get("retries", 0))
-            self.emit("sources_exhausted", why=why, objects=[o["name"] for o in self.s["objects"]],
-                      retries=retries, max_retries=self.config.max_retries)
-            if retries < self.config.max_retries:
-                # More data can turn a failed discovery or hypothesis around
-                # (more interactions, a better extractor): record with the
-                # current options and go round again.
-                self.s["retries"] = retries + 1
-                self.say(f"every source tried without a new object: recording more data "
-                         f"(retry {retries + 1} of {self.config.max_retries})")
-                self.s["phase"] = "record"
-            else:
-                self.finish("no source yields a new confirmed object (all sources tried after the last addition)")
+            if self._wants_reward_stage():
+                # Physical objects first (Sec. III.D: objects more directly
+                # manipulated are easier to learn about); then the reward.
+                self.s["phase"] = "reward"
+                return
+            self._sources_exhausted(why)
         else:
             self.s["phase"] = "discover"
+
+    def _sources_exhausted(self, why: str) -> None:
+        """Every source (and the reward object) tried since the last addition
+        without a new confirmed option set: retry with more data, or stop."""
+        retries = int(self.s.get("retries", 0))
+        self.emit("sources_exhausted", why=why, objects=[o["name"] for o in self.s["objects"]],
+                  retries=retries, max_retries=self.config.max_retries)
+        if retries < self.config.max_retries:
+            # More data can turn a failed discovery or hypothesis around
+            # (more interactions, a better extractor): record with the
+            # current options and go round again.
+            self.s["retries"] = retries + 1
+            self.say(f"every source tried without a new object: recording more data "
+                     f"(retry {retries + 1} of {self.config.max_retries})")
+            self.s["phase"] = "record"
+        else:
+            self.finish("no source yields a new confirmed object (all sources tried after the last addition)")
 
     def _stage_discover(self) -> str:
         cfg = self.config
@@ -897,8 +961,12 @@ class _Loop:
         prev_step = np.concatenate([[np.inf], step[:-1]])
         motion = valid & np.concatenate([valid[1:], [False]]) & (step <= jump_max) & (prev_step <= jump_max)
         e = e & motion
+        if cfg.null_tol > 0 and not src_p.abstract:
+            e = e & (step >= cfg.null_tol)
         seed = int(jax.random.randint(self.stage_key(), (), 0, 2**31 - 1))
         hyps = prop.propose(None, tar, c, e, cfg.proposal_for(self.hier.depth + 1), seed, valid=motion)
+        if cfg.null_tol > 0 and not src_p.abstract and hyps.num:
+            hyps = _drop_null(hyps, cfg.null_tol)
         self.hyps = hyps
         self.s["hypotheses"] = {"reason": hyps.reason, "diagnostics": [list(x) for x in hyps.diagnostics]}
         self.emit("proposal", source=src_name, target=cand["name"], num=hyps.num,
@@ -927,6 +995,8 @@ class _Loop:
         cfg = self.config
         t0 = time.perf_counter()
         cand = self.s["candidate"]
+        if cand.get("kind") == "reward":
+            return self._evaluate_reward()
         src_name, src_p = self.sources()[self.s["source_ptr"]]
         name = f"evaluate_{cand['name']}"
         sub = self._sub_hierarchy(src_name)
@@ -965,61 +1035,162 @@ class _Loop:
             self.emit("abandon", source=src_name, target=cand["name"], why="causal test failed (Eq. 8)")
             self._next_source("causal test failed")
         else:
-            oset = dataclasses.replace(out.option_set, name=cand["name"])
-            self.hier = self.hier.add(oset)
             self.perceptions.append(tar_p)
             self.s["objects"].append({"name": cand["name"], "source": src_name, "level": level,
                                       "f1": cand["f1"], "perception": cand["perception"]})
-            self.s["levels"].append({
-                "name": cand["name"], "source": src_name, "target": cand["name"], "num_actions": oset.num_actions,
-                "policy": _to_spec(oset.policy),
-                "static": {"duration": oset.duration, "interrupt": oset.interrupt, "pos_scale": oset.pos_scale,
-                           "vel_scale": oset.vel_scale, "rel_scale": oset.rel_scale, "name": oset.name},
-                "hyp_reason": oset.hypotheses.reason,
-                "hyp_diag": [list(x) for x in oset.hypotheses.diagnostics],
-            })
-            # Does an option of the new top level earn high extrinsic reward?
-            sc = score_options(self.env, self.env_params, jax.random.fold_in(self.stage_key(), 1), self.hier,
-                               cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
-            score_frames = self.hier.num_top * cfg.score_envs * cfg.score_steps
-            self.charge("score", score_frames)
-            best = float(sc.max())
-            self.s["curve"].append([self.total_frames(), best])
-            self.emit("added", object=cand["name"], level=level, num_options=oset.num_options,
-                      extrinsic_per_option=sc.round(4).tolist(), best=best, threshold=cfg.reward_threshold,
-                      score_frames=score_frames)
-            self.say(f"added level {level} ({cand['name']}, {oset.num_options} options); extrinsic score "
-                     f"per option {sc.round(2).tolist()} vs threshold {cfg.reward_threshold}")
-            self.s["candidate"] = None
-            self.candidate_params = None
-            self.s["hypotheses"] = None
-            self.hyps = None
-            if cfg.perception == "state" and len(self.s["objects"]) >= 2:
-                self._reward_hypothesis()
-            if best >= cfg.reward_threshold:
-                self.finish(f"option of {cand['name']} earns extrinsic {best:.3f} >= {cfg.reward_threshold}", True)
-            else:
-                self.s["phase"] = "record"
+            score_frames = self._add_level(out.option_set, cand["name"], src_name, cand["name"], level)
         if self.s["phase"] != "done" and self.s["iterations"] >= cfg.max_iterations:
             self.finish(f"iteration limit ({cfg.max_iterations} evaluations) reached")
         return self._done_stage(name, t0, frames + score_frames)
 
-    def _reward_hypothesis(self) -> None:
-        """Sec. IV.A: does proximity of the newest object and another object
-        correlate with extrinsic-reward changepoints? Logged as a decision;
-        learning a reward option set needs a located target, which
-        ``evaluation.learn_option_set`` requires, so the loop's termination is
-        read from the extrinsic score of the learned options instead."""
+    def _add_level(self, option_set: hi.OptionSet, name: str, src_name: str, tar_name: str, level: int,
+                   kind: str = "object") -> int:
+        """Put a confirmed option set on top of H, score its options on the
+        extrinsic reward (frames charged) and decide: stop on high reward,
+        else record data with the new options. Returns the scoring frames."""
+        cfg = self.config
+        oset = dataclasses.replace(option_set, name=name)
+        self.hier = self.hier.add(oset)
+        self.s["levels"].append({
+            "name": name, "source": src_name, "target": tar_name, "kind": kind, "num_actions": oset.num_actions,
+            "policy": _to_spec(oset.policy),
+            "static": {"duration": oset.duration, "interrupt": oset.interrupt, "pos_scale": oset.pos_scale,
+                       "vel_scale": oset.vel_scale, "rel_scale": oset.rel_scale, "name": oset.name},
+            "hyp_reason": oset.hypotheses.reason,
+            "hyp_diag": [list(x) for x in oset.hypotheses.diagnostics],
+        })
+        # Does an option of the new top level earn high extrinsic reward?
+        sc = score_options(self.env, self.env_params, jax.random.fold_in(self.stage_key(), 1), self.hier,
+                           cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
+        score_frames = self.hier.num_top * cfg.score_envs * cfg.score_steps
+        self.charge("score", score_frames)
+        best = float(sc.max())
+        self.s["curve"].append([self.total_frames(), best])
+        self.emit("added", object=name, kind=kind, level=level, num_options=oset.num_options,
+                  extrinsic_per_option=sc.round(4).tolist(), best=best, threshold=cfg.reward_threshold,
+                  score_frames=score_frames)
+        self.say(f"added level {level} ({name}, {oset.num_options} options); extrinsic score "
+                 f"per option {sc.round(2).tolist()} vs threshold {cfg.reward_threshold}")
+        self.s["candidate"] = None
+        self.candidate_params = None
+        self.s["hypotheses"] = None
+        self.hyps = None
+        if best >= cfg.reward_threshold:
+            self.finish(f"option of {name} earns extrinsic {best:.3f} >= {cfg.reward_threshold}", True)
+        else:
+            self.s["phase"] = "record"
+        return score_frames
+
+    # ------------------------------------------------- the reward object
+    def _top_is_reward(self) -> bool:
+        return bool(self.s["levels"]) and self.s["levels"][-1].get("kind") == "reward"
+
+    def _wants_reward_stage(self) -> bool:
+        """The reward object (Sec. IV.A) is tried once per data set D (a
+        retry's new data gives it another chance) when discovery has found no
+        new physical object, if the newest object can be paired with another;
+        never on top of a reward level."""
+        return (self.config.reward_evaluation is not None and bool(self.s["objects"])
+                and not self._top_is_reward()
+                and self.s.get("reward_data") != len(self.data_chunks)
+                and len(self._reward_partners()) > 0)
+
+    def _reward_partners(self) -> list[tuple[str, dict, Any]]:
+        """Objects the newest object may be brought to: (name, perception
+        spec, params). Perfect perception: every other slice of the state
+        (a resting object, e.g. the pusher's target, is never discovered by
+        motion, yet it is an object of the state); pixels: the other learned
+        objects."""
+        newest = self.s["objects"][-1]
+        if self.config.perception == "state":
+            return [(f"s{start}", _perception_spec(hi.state_slice(start)), None) for start in self._state_objects()
+                    if start != newest["perception"]["start"]]
+        return [(o["name"], o["perception"], p.params) for o, p in zip(self.s["objects"][:-1], self.perceptions[:-1])]
+
+    def _positions_of(self, spec: dict, params: Any, obs: np.ndarray) -> np.ndarray:
+        p = _perception_from(spec, params)
+        if p.kind == "state":
+            return np.asarray(obs[:, p.start:p.start + 2], np.float32)
+        return object_positions(p, obs)
+
+    def _stage_reward(self) -> str:
+        """Sec. IV.A: is the proximity of the newest object to another object
+        correlated with changepoints of the extrinsic reward? Of the pairs
+        with a hypothesis, the one with the highest F1 (Eq. 3: reward changes
+        while proximate, against all proximate times and all changes) becomes
+        the reward candidate: an object that is near the newest one all the
+        time (the gripper pushing the block) is proximate at reward changes
+        too, but it is not what the reward is about."""
+        cfg = self.config
+        t0 = time.perf_counter()
         data = self.data
-        newest = self.perceptions[-1]
-        a = data["obs"][:, newest.start:newest.start + 2] if newest.kind == "state" else object_positions(newest, data["obs"])
-        for start in self._state_objects():
-            if newest.kind == "state" and start == newest.start:
-                continue
-            b = data["obs"][:, start:start + 2]
-            h = prop.propose_reward(a, b, data["reward"], self.config.reward_proposal, data["done"])
-            self.emit("reward_proposal", a=self.s["objects"][-1]["name"], b=f"s{start}", num=h.num,
-                      reason=h.reason, diagnostics=dict(h.diagnostics))
+        self.s["reward_data"] = len(self.data_chunks)
+        newest = self.s["objects"][-1]
+        a = self._positions_of(newest["perception"], self.perceptions[-1].params, data["obs"])
+        best = None
+        for name, spec, params in self._reward_partners():
+            b = self._positions_of(spec, params, data["obs"])
+            h = prop.propose_reward(a, b, data["reward"], cfg.reward_proposal, data["done"])
+            diag = dict(h.diagnostics)
+            self.emit("reward_proposal", source=newest["name"], target=name, num=h.num,
+                      means=np.asarray(h.means).round(3).tolist(), reason=h.reason, diagnostics=diag)
+            self.say(f"reward proposal {newest['name']} near {name}: {h.num} hypotheses "
+                     + (str(np.asarray(h.means).round(2).tolist()) if h.num else f"({h.reason})"))
+            if h.num and (best is None or diag["f1"] > best[3]):
+                best = (name, spec, params, diag["f1"], h)
+        if best is None:
+            self.emit("abandon", source=newest["name"], target="reward",
+                      why="no object's proximity is correlated with reward changepoints")
+            self._sources_exhausted("no reward hypothesis")
+        else:
+            name, spec, params, _, h = best
+            self.s["candidate"] = {"kind": "reward", "source": newest["name"], "name": "reward", "target": name,
+                                   "f1": float(dict(h.diagnostics)["f1"]), "perception": spec}
+            self.candidate_params = params
+            self.hyps = h
+            self.s["hypotheses"] = {"reason": h.reason, "diagnostics": [list(x) for x in h.diagnostics]}
+            self.s["phase"] = "evaluate"
+        return self._done_stage("propose_reward", t0, 0)
+
+    def _evaluate_reward(self) -> str:
+        """Learn and test (Eq. 8) the reward option set: over the top level's
+        options, source the newest object, target its partner, rewarded when
+        the extrinsic reward changes by p_k while they are proximate."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        cand = self.s["candidate"]
+        level = self.hier.depth + 1
+        self.s["iterations"] += 1
+        ev = _evaluation()
+        src_p = self.perceptions[-1]
+        tar_p = self._candidate_perception()
+        out = ev.learn_option_set(self.stage_key(), self.env, self.env_params, self.hier, src_p, tar_p, self.hyps,
+                                  cfg.reward_evaluation)
+        frames = int(out.frames)
+        self.charge("evaluate_reward", frames)
+        causal = out.causal
+        confirmed = bool(np.asarray(causal.confirmed))
+        self.emit("evaluation", source=cand["source"], target="reward", partner=cand["target"], level=level,
+                  frames=frames, learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
+                  diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(),
+                  confirmed=confirmed, wall_s=round(time.perf_counter() - t0, 2))
+        self.say(f"evaluation {cand['source']} -> reward (near {cand['target']}): diff "
+                 f"{np.asarray(causal.diff).round(4).tolist()} -> {'confirmed' if confirmed else 'rejected'} "
+                 f"(Eq. 8), {frames} frames")
+        score_frames = 0
+        if not confirmed:
+            self.emit("abandon", source=cand["source"], target="reward", why="causal test failed (Eq. 8)")
+            self.s["candidate"] = None
+            self.candidate_params = None
+            self.s["hypotheses"] = None
+            self.hyps = None
+            self._sources_exhausted("reward option set failed the causal test")
+        else:
+            score_frames = self._add_level(out.option_set, "reward", cand["source"], cand["target"], level,
+                                           kind="reward")
+        if self.s["phase"] != "done" and self.s["iterations"] >= cfg.max_iterations:
+            self.finish(f"iteration limit ({cfg.max_iterations} evaluations) reached")
+        return self._done_stage("evaluate_reward", t0, frames + score_frames)
 
     def _stage_record(self) -> str:
         cfg = self.config
@@ -1051,6 +1222,8 @@ class _Loop:
             success=bool(self.s["success"]),
             reason=self.s["reason"],
             data=self.data if self.data_chunks else {},
+            levels=[{"name": l["name"], "source": l["source"], "target": l["target"], "kind": l.get("kind", "object")}
+                    for l in self.s["levels"]],
         )
 
 
@@ -1068,6 +1241,9 @@ def _rebuild(s: dict, arrays: dict, num_actions: int) -> tuple[list, hi.Hierarch
         for o, p in zip(s["objects"], perceptions):
             if o["name"] == name:
                 return p
+        if name[:1] == "s" and name[1:].isdigit():
+            # A reward level's partner: a slice of the state never discovered.
+            return hi.state_slice(int(name[1:]))
         raise checkpoint.CheckpointError(f"checkpoint level refers to unknown object {name!r}")
 
     h = hi.hierarchy(num_actions)
@@ -1126,6 +1302,21 @@ def _restore_params(arrays: dict, policy: nn.Module, num_options: int) -> Any:
     leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
     names = ["/".join(checkpoint._key_str(k) for k in p) for p, _ in leaves]
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(flat_got[n]) for n in names])
+
+
+def _drop_null(hyps: prop.Hypotheses, null_tol: float) -> prop.Hypotheses:
+    """``hyps`` without the hypotheses whose displacement is below ``null_tol`` px."""
+    means = np.asarray(hyps.means)
+    keep = np.flatnonzero(np.linalg.norm(means, axis=-1) >= null_tol)
+    if keep.size == means.shape[0]:
+        return hyps
+    diag = dict(hyps.diagnostics)
+    diag["num_null_dropped"] = int(means.shape[0] - keep.size)
+    return hyps.replace(
+        means=hyps.means[keep], eps=hyps.eps[keep], counts=hyps.counts[keep],
+        reason=hyps.reason if keep.size else f"only displacements below null_tol={null_tol} px were proposed",
+        diagnostics=tuple(sorted(diag.items())),
+    )
 
 
 def _valid(done: np.ndarray) -> np.ndarray:

@@ -158,3 +158,18 @@ def test_compare_cli(tmp_path, capsys):
     text = cmp.main(["--runs", str(tmp_path), "--out", str(out)])
     assert out.read_text() == text
     assert "| Random | - | not reached in 100 (best 1.0) | 1.0 | 100 | Random |" in text
+
+
+def test_compare_groups_a_loop_run_by_iteration():
+    st = lambda n, f: {"name": n, "frames": f, "wall_s": 0.0}
+    res = {"levels": [{"name": "s0", "source": "actions", "target": "s0", "kind": "object"},
+                      {"name": "s2", "source": "s0", "target": "s2", "kind": "object"},
+                      {"name": "reward", "source": "s2", "target": "s4", "kind": "reward"}],
+           "stages": [st("random", 100), st("discover_actions", 0), st("evaluate_s0", 10), st("record", 50),
+                      # a rejected block candidate, then the one added
+                      st("evaluate_s2", 7), st("record", 5), st("evaluate_s2", 20), st("record", 30),
+                      st("propose_reward", 0), st("evaluate_reward", 40), st("record", 9)]}
+    assert cmp.iteration_frames(res) == {"Random": 100, "Gripper": 10, "Block": 82, "Reward": 70}
+    assert cmp.iteration_frames({"stages": res["stages"]}) is None
+    # A level whose evaluation stage is missing: not a loop run we can split.
+    assert cmp.iteration_frames(dict(res, stages=res["stages"][:3])) is None

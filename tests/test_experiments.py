@@ -102,3 +102,19 @@ def test_full_breakout_loop_finds_paddle_then_ball_and_beats_flat_baselines(tmp_
     flat = {m: baselines.run_baseline(m, "breakout", jax.random.PRNGKey(0), cfg)["score"]
             for m in ("random", "ppo-state")}
     assert res["score"] > 2 * max(flat.values()) and res["score"] >= 10, (res["score"], flat)
+
+
+@pytest.mark.slow
+def test_full_pusher_loop_learns_gripper_block_and_reward_options(tmp_path):
+    """The full pusher loop with perfect perception, seed 0 (the paper's
+    setting): the gripper (s0) from the actions, the block (s2) from the
+    gripper, then the reward object, near the target (s4), over the block
+    options (Sec. IV.A), and its reward option succeeds in most test
+    episodes. Seed 0 (2026-12-15): 72% (the paper's 90-95% is reached by
+    other seeds, RESULTS.md), random block options 13%, flat PPO on the true
+    state 3% after 8M steps."""
+    res = pusher.main(["--out", str(tmp_path / "pu"), "--seed", "0", "--quiet", "--test-games", "64"])
+    assert [(l["source"], l["target"], l["kind"]) for l in res["levels"]] == [
+        ("actions", "s0", "object"), ("s0", "s2", "object"), ("s2", "s4", "reward")], res["levels"]
+    assert res["finished"], res["reason"]
+    assert res["score"] >= 0.5, res["score"]

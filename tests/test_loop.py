@@ -254,3 +254,67 @@ def test_exhausted_sources_record_more_data_and_retry(tmp_path, retries):
 def test_max_retries_is_validated():
     with pytest.raises(ValueError, match="max_retries"):
         tiny_pusher(max_retries=-1)
+
+
+def _tiny_reward_eval() -> ev.EvaluationConfig:
+    base = tiny_pusher().evaluation[0]
+    return dataclasses.replace(
+        base, option_env=dataclasses.replace(base.option_env, reward_source="extrinsic", eps_prox=12.0),
+        name="reward")
+
+
+def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_level(tmp_path):
+    cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=4)
+    env, params = envs.make("Pusher")
+    lp = loop._Loop(env, params, cfg, jax.random.PRNGKey(0), tmp_path, verbose=False)
+    while lp.hier.depth < 1 and not lp.s["finished"]:
+        lp.step()
+    assert lp.hier.depth == 1 and lp.s["objects"][-1]["name"] == "s0"
+    # D where the gripper (s0) is beside the block (s2) all the time but near
+    # the target (s4) only when the reward changes: both pairs are proximate
+    # at every reward change (precision 1), only s4's proximity is specific.
+    t = 600
+    obs = np.zeros((t, 6), np.float32)
+    obs[:, 0:2] = (40, 40)
+    obs[:, 2:4] = (40, 47)
+    obs[:, 4:6] = (10, 70)
+    hits = np.arange(50, t, 60)
+    obs[hits, 4:6] = (40, 32)
+    reward = np.zeros(t, np.float32)
+    reward[hits] = 1.0
+    done = np.zeros(t, bool)
+    done[hits] = True
+    lp.data_chunks.append(dict(obs=obs, actions=np.zeros(t, np.int32), options=np.zeros(t, np.int32),
+                               done=done, reward=reward))
+    lp.s["phase"] = "reward"
+    lp.step()
+    props = {x["target"]: x for x in lp.log if x["event"] == "reward_proposal"}
+    assert set(props) == {"s2", "s4"}
+    assert props["s2"]["diagnostics"]["precision"] == props["s4"]["diagnostics"]["precision"] == 1.0
+    assert props["s4"]["diagnostics"]["f1"] > props["s2"]["diagnostics"]["f1"]
+    assert lp.s["candidate"]["kind"] == "reward" and lp.s["candidate"]["target"] == "s4"
+    np.testing.assert_allclose(np.asarray(lp.hyps.means), [[1.0]])
+    lp.step()  # learn and test the reward options (always confirmed here)
+    ev_rec = [x for x in lp.log if x["event"] == "evaluation"][-1]
+    assert ev_rec["target"] == "reward" and ev_rec["partner"] == "s4" and ev_rec["confirmed"]
+    assert lp.s["ledger"]["evaluate_reward"] == ev_rec["frames"] > 0
+    assert lp.hier.depth == 2 and lp.s["levels"][-1]["kind"] == "reward"
+    top = lp.hier.levels[-1]
+    assert top.source.start == 0 and top.target.start == 4 and top.num_actions == lp.hier.levels[0].num_options
+    # Not a located object: the reward level adds no discovery source.
+    assert [o["name"] for o in lp.s["objects"]] == ["s0"]
+    loop._save_final(lp)
+    h, objects = loop.load_hierarchy(tmp_path)
+    assert h.depth == 2 and h.levels[-1].target.start == 4
+    assert_trees_equal(jax.tree.map(np.asarray, h.levels[-1].params), jax.tree.map(np.asarray, top.params))
+    # No reward stage on top of a reward level.
+    assert not lp._wants_reward_stage()
+
+
+def test_reward_evaluation_is_validated():
+    with pytest.raises(ValueError, match="extrinsic"):
+        tiny_pusher(reward_evaluation=tiny_pusher().evaluation[0])
+    with pytest.raises(TypeError, match="EvaluationConfig"):
+        tiny_pusher(reward_evaluation="ppo")
+    with pytest.raises(ValueError, match="null_tol"):
+        tiny_pusher(null_tol=-1.0)
