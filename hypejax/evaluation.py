@@ -827,6 +827,7 @@ def _propose_stage(data, tar_slice, src_slice, champ_cfg, prop_cfg, eps_prox, dr
                    max_disp=10.0):
     """Hypotheses for one target (perfect perception: obs slices)."""
     from hypejax import changepoints, interactions
+    from hypejax.proposal import drop_null as drop_null_hypotheses
     from hypejax.proposal import propose
 
     obs, done = data["obs"], data["done"]
@@ -853,16 +854,7 @@ def _propose_stage(data, tar_slice, src_slice, champ_cfg, prop_cfg, eps_prox, dr
         e = e & moved
     hyps = propose(src, tar, c, e, prop_cfg, seed=seed)
     if drop_null and src_slice is not None and hyps.num:
-        keep = np.linalg.norm(np.asarray(hyps.means), axis=1) >= null_tol
-        if not keep.all():
-            idx = np.flatnonzero(keep)
-            diag = dict(hyps.diagnostics)
-            diag["num_null_dropped"] = int((~keep).sum())
-            hyps = hyps.replace(
-                means=hyps.means[idx], eps=hyps.eps[idx], counts=hyps.counts[idx],
-                reason="" if idx.size else "only a null displacement was proposed",
-                diagnostics=tuple(sorted(diag.items())),
-            )
+        hyps = drop_null_hypotheses(hyps, null_tol)
     return hyps
 
 

@@ -540,6 +540,14 @@ def object_positions(perception: hi.Perception, obs: np.ndarray, chunk: int = 25
     return np.asarray(out, np.float32)
 
 
+def _located(perception: hi.Perception, obs: np.ndarray) -> np.ndarray:
+    """float32[T, 2] positions of an object over the observations ``obs``: a
+    slice of a state vector, or its extractor run on frames."""
+    if perception.kind == "state":
+        return np.asarray(obs[:, perception.start:perception.start + 2], np.float32)
+    return object_positions(perception, obs)
+
+
 @jax.jit
 def _positions_jit(p: hi.Perception, xs: jax.Array) -> jax.Array:
     return jax.lax.map(lambda xc: jax.vmap(lambda o: hi.locate(p, o, jnp.int32(0)))(xc), xs)
@@ -932,7 +940,7 @@ class _Loop:
         if src_p.abstract:
             e = np.asarray(ia.action_eligible(jnp.asarray(data["actions"])))
         else:
-            src = object_positions(src_p, data["obs"]) if src_p.kind != "state" else data["obs"][:, src_p.start:src_p.start + 2]
+            src = _located(src_p, data["obs"])
             e = np.asarray(ia.proximity_eligible(jnp.asarray(src, jnp.float32), jnp.asarray(tar), cfg.eps_prox))
         return c.astype(bool), (e & valid).astype(bool)
 
@@ -947,7 +955,7 @@ class _Loop:
         tar_p = self._candidate_perception()
         data = self.data
         valid = _valid(data["done"])
-        tar = object_positions(tar_p, data["obs"]) if tar_p.kind != "state" else data["obs"][:, tar_p.start:tar_p.start + 2].astype(np.float32)
+        tar = _located(tar_p, data["obs"])
         c, e = self._c_e(src_p, data, tar, valid)
         # Displacements across a reset are not motions: transition t needs valid t+1.
         e = e & np.concatenate([valid[1:], [False]])
@@ -966,7 +974,7 @@ class _Loop:
         seed = int(jax.random.randint(self.stage_key(), (), 0, 2**31 - 1))
         hyps = prop.propose(None, tar, c, e, cfg.proposal_for(self.hier.depth + 1), seed, valid=motion)
         if cfg.null_tol > 0 and not src_p.abstract and hyps.num:
-            hyps = _drop_null(hyps, cfg.null_tol)
+            hyps = prop.drop_null(hyps, cfg.null_tol)
         self.hyps = hyps
         self.s["hypotheses"] = {"reason": hyps.reason, "diagnostics": [list(x) for x in hyps.diagnostics]}
         self.emit("proposal", source=src_name, target=cand["name"], num=hyps.num,
@@ -1107,12 +1115,6 @@ class _Loop:
                     if start != newest["perception"]["start"]]
         return [(o["name"], o["perception"], p.params) for o, p in zip(self.s["objects"][:-1], self.perceptions[:-1])]
 
-    def _positions_of(self, spec: dict, params: Any, obs: np.ndarray) -> np.ndarray:
-        p = _perception_from(spec, params)
-        if p.kind == "state":
-            return np.asarray(obs[:, p.start:p.start + 2], np.float32)
-        return object_positions(p, obs)
-
     def _stage_reward(self) -> str:
         """Sec. IV.A: is the proximity of the newest object to another object
         correlated with changepoints of the extrinsic reward? Of the pairs
@@ -1126,10 +1128,10 @@ class _Loop:
         data = self.data
         self.s["reward_data"] = len(self.data_chunks)
         newest = self.s["objects"][-1]
-        a = self._positions_of(newest["perception"], self.perceptions[-1].params, data["obs"])
+        a = _located(self.perceptions[-1], data["obs"])
         best = None
         for name, spec, params in self._reward_partners():
-            b = self._positions_of(spec, params, data["obs"])
+            b = _located(_perception_from(spec, params), data["obs"])
             h = prop.propose_reward(a, b, data["reward"], cfg.reward_proposal, data["done"])
             diag = dict(h.diagnostics)
             self.emit("reward_proposal", source=newest["name"], target=name, num=h.num,
@@ -1302,21 +1304,6 @@ def _restore_params(arrays: dict, policy: nn.Module, num_options: int) -> Any:
     leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
     names = ["/".join(checkpoint._key_str(k) for k in p) for p, _ in leaves]
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(flat_got[n]) for n in names])
-
-
-def _drop_null(hyps: prop.Hypotheses, null_tol: float) -> prop.Hypotheses:
-    """``hyps`` without the hypotheses whose displacement is below ``null_tol`` px."""
-    means = np.asarray(hyps.means)
-    keep = np.flatnonzero(np.linalg.norm(means, axis=-1) >= null_tol)
-    if keep.size == means.shape[0]:
-        return hyps
-    diag = dict(hyps.diagnostics)
-    diag["num_null_dropped"] = int(means.shape[0] - keep.size)
-    return hyps.replace(
-        means=hyps.means[keep], eps=hyps.eps[keep], counts=hyps.counts[keep],
-        reason=hyps.reason if keep.size else f"only displacements below null_tol={null_tol} px were proposed",
-        diagnostics=tuple(sorted(diag.items())),
-    )
 
 
 def _valid(done: np.ndarray) -> np.ndarray:

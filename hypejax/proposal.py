@@ -340,6 +340,24 @@ def propose(
     return hyps.replace(diagnostics=tuple(sorted(diag.items())))
 
 
+def drop_null(hyps: Hypotheses, null_tol: float) -> Hypotheses:
+    """``hyps`` without the hypotheses whose displacement ``||p_k||`` is below
+    ``null_tol`` (pixels per step): "the target stays where it is" is what it
+    does without the source. ``diagnostics`` gains ``num_null_dropped``; with
+    none left, ``reason`` says so."""
+    means = np.asarray(hyps.means)
+    keep = np.flatnonzero(np.linalg.norm(means, axis=-1) >= null_tol)
+    if keep.size == means.shape[0]:
+        return hyps
+    diag = hyps.diag()
+    diag["num_null_dropped"] = int(means.shape[0] - keep.size)
+    return hyps.replace(
+        means=hyps.means[keep], eps=hyps.eps[keep], counts=hyps.counts[keep],
+        reason=hyps.reason if keep.size else f"only displacements below null_tol={null_tol} px were proposed",
+        diagnostics=tuple(sorted(diag.items())),
+    )
+
+
 # --------------------------------------------------------------- reward object
 @dataclasses.dataclass(frozen=True)
 class RewardProposalConfig:
