@@ -122,11 +122,12 @@ class HyPEConfig:
         reward_proposal: reward-object proposal (Sec. IV.A).
         reward_evaluation: the reward object (Sec. IV.A), an
             ``EvaluationConfig`` with ``option_env.reward_source="extrinsic"``:
-            after the data recorded with a new level's options, is the
-            proximity of that level's object to another object correlated
-            with changepoints of the extrinsic reward? If so, an option set
-            over the new level, rewarded by those reward changes, is learned
-            and tested like any other (Eq. 8) and joins H as the top level.
+            when discovery from every source has found no new physical
+            object (once per data set D), is the proximity of the newest
+            object to another object correlated with changepoints of the
+            extrinsic reward? If so, an option set over the top level,
+            rewarded by those reward changes, is learned and tested like any
+            other (Eq. 8) and joins H as the top level.
             None: no reward stage (Breakout: the ball's options earn the
             reward themselves).
         evaluation: one ``hypejax.evaluation.EvaluationConfig`` per hierarchy
@@ -821,10 +822,7 @@ class _Loop:
     def _next_source(self, why: str) -> None:
         """Move object discovery on to the next source in BFS order."""
         self.s["source_ptr"] += 1
-        self.s["candidate"] = None
-        self.candidate_params = None
-        self.s["hypotheses"] = None
-        self.hyps = None
+        self._clear_candidate()
         if self.s["source_ptr"] >= len(self.sources()):
             if self._wants_reward_stage():
                 # Physical objects first (Sec. III.D: objects more directly
@@ -834,6 +832,13 @@ class _Loop:
             self._sources_exhausted(why)
         else:
             self.s["phase"] = "discover"
+
+    def _clear_candidate(self) -> None:
+        """Forget the candidate object and its hypotheses (decided on)."""
+        self.s["candidate"] = None
+        self.candidate_params = None
+        self.s["hypotheses"] = None
+        self.hyps = None
 
     def _sources_exhausted(self, why: str) -> None:
         """Every source (and the reward object) tried since the last addition
@@ -1079,10 +1084,7 @@ class _Loop:
                   score_frames=score_frames)
         self.say(f"added level {level} ({name}, {oset.num_options} options); extrinsic score "
                  f"per option {sc.round(2).tolist()} vs threshold {cfg.reward_threshold}")
-        self.s["candidate"] = None
-        self.candidate_params = None
-        self.s["hypotheses"] = None
-        self.hyps = None
+        self._clear_candidate()
         if best >= cfg.reward_threshold:
             self.finish(f"option of {name} earns extrinsic {best:.3f} >= {cfg.reward_threshold}", True)
         else:
@@ -1182,10 +1184,7 @@ class _Loop:
         score_frames = 0
         if not confirmed:
             self.emit("abandon", source=cand["source"], target="reward", why="causal test failed (Eq. 8)")
-            self.s["candidate"] = None
-            self.candidate_params = None
-            self.s["hypotheses"] = None
-            self.hyps = None
+            self._clear_candidate()
             self._sources_exhausted("reward option set failed the causal test")
         else:
             score_frames = self._add_level(out.option_set, "reward", cand["source"], cand["target"], level,
