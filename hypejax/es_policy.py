@@ -47,7 +47,8 @@ class ESConfig:
         episode_length: fixed rollout length in agent steps; the return is
             summed until the first done or this many steps.
         sigma0: initial CMA-ES step size (std of the search distribution).
-        hidden: hidden units of the default :class:`PolicyMLP` (paper: 64).
+        hidden: hidden units of the default :class:`PolicyMLP` (paper: 64);
+            0 makes it linear (logits = W obs + b).
         greedy: act with ``argmax(logits)``; otherwise sample from softmax.
         eval_mean: also evaluate the distribution mean every generation
             (one extra candidate) and report it as ``mean_params``'s fitness.
@@ -72,8 +73,10 @@ class ESConfig:
     max_frames: int = 0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.hidden, (int, np.integer)) or isinstance(self.hidden, bool) or self.hidden < 0:
+            raise ValueError(f"ESConfig.hidden must be an int >= 0 (0: linear), got {self.hidden!r}")
         for name in ("population_size", "num_generations", "episodes_per_candidate",
-                     "episode_length", "hidden"):
+                     "episode_length"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"ESConfig.{name} must be a positive int, got {v!r}")
@@ -86,14 +89,16 @@ class ESConfig:
 
 
 class PolicyMLP(nn.Module):
-    """obs float32[obs_dim] -> logits float32[num_actions]; one tanh hidden layer."""
+    """obs float32[obs_dim] -> logits float32[num_actions]; one tanh hidden
+    layer (``hidden=0``: linear)."""
 
     num_actions: int
     hidden: int = 64
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.tanh(nn.Dense(self.hidden)(x))
+        if self.hidden:
+            x = nn.tanh(nn.Dense(self.hidden)(x))
         return nn.Dense(self.num_actions)(x)
 
 

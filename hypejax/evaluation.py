@@ -65,7 +65,13 @@ from hypejax.hierarchy import (
     OptionSet,
     Perception,
 )
-from hypejax.networks import MeanEmbeddingPolicy, MLPPolicy, OptionSetPolicy
+from hypejax.networks import (
+    NUM_FEATURES,
+    MeanEmbeddingPolicy,
+    MLPPolicy,
+    OptionSetPolicy,
+    feature_indices,
+)
 from hypejax.ppo import PPOConfig, check_finite, make_train
 from hypejax.proposal import Hypotheses
 
@@ -74,6 +80,8 @@ __all__ = [
     "CausalResult",
     "EvaluationResult",
     "ESOptionMLP",
+    "PolicyClass",
+    "controlled_inputs",
     "causal_test",
     "learn_option_set",
     "measure_options",
@@ -87,6 +95,60 @@ __all__ = [
 
 LEARNERS = ("ppo", "es")
 NETWORKS = ("mean_embedding", "mlp")
+ES_FITNESS = ("reward", "margin")
+
+
+def _check_inputs_spec(inputs: Any, what: str) -> None:
+    if inputs is None or inputs == "controlled":
+        return
+    if isinstance(inputs, str) or not isinstance(inputs, tuple):
+        raise ValueError(f"{what} must be None, 'controlled' or a tuple of feature names, got {inputs!r}")
+    try:
+        feature_indices(inputs)
+    except ValueError as e:
+        raise ValueError(f"{what}: {e}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyClass:
+    """One rung of the CMA-ES learner's Occam order (``EvaluationConfig.es_ladder``).
+
+    Attributes:
+      inputs: the policy's inputs (as ``EvaluationConfig.es_inputs``:
+        ``"controlled"``, a tuple of feature names, or None for all).
+      hidden: tanh hidden units; 0 is a linear policy (logits = W x + b).
+      max_frames: CMA-ES budget of experienced env steps for this class.
+    """
+
+    inputs: Any = "controlled"
+    hidden: int = 0
+    max_frames: int = 10_000
+
+    def __post_init__(self):
+        _check_inputs_spec(self.inputs, "PolicyClass.inputs")
+        for f in ("hidden", "max_frames"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (0 if f == "hidden" else 1):
+                raise ValueError(f"PolicyClass.{f} must be an int >= {0 if f == 'hidden' else 1}, got {v!r}")
+
+
+def controlled_inputs(hierarchy: Hierarchy, tol: float = 0.5) -> tuple[str, ...]:
+    """The source-target offset along the directions the source can be moved:
+    ``"relative.row"`` / ``"relative.col"`` for each axis along which some
+    hypothesis of the hierarchy's top level (the source's options) displaces
+    the source by more than ``tol`` px; ``("relative",)`` when the hierarchy
+    is empty (primitive actions: no learned motion to read) or no axis
+    qualifies. Breakout's paddle options move it only along columns, so a
+    ball option over them sees ``("relative.col",)``."""
+    if not hierarchy.depth:
+        return ("relative",)
+    means = np.abs(np.asarray(hierarchy.levels[-1].hypotheses.means, np.float64))
+    if means.ndim != 2 or means.shape[1] != 2:
+        return ("relative",)
+    axes = [c for c, name in enumerate(("row", "col")) if means[:, c].max(initial=0.0) > tol]
+    if len(axes) in (0, 2):
+        return ("relative",)
+    return (f"relative.{('row', 'col')[axes[0]]}",)
 
 
 # ------------------------------------------------------------------ config
@@ -108,10 +170,26 @@ class EvaluationConfig:
       network: PPO policy of each option: ``"mean_embedding"`` (Eq. 7) or
         ``"mlp"``.
       embed_dim: N of Eq. (7) (the paper's pusher: 4096).
-      es_inputs: rows of ``object_features`` (names in
-        ``hypejax.networks.FEATURE_NAMES``) fed to the CMA-ES MLP; None: all.
-        The original ball option saw only the ball-paddle offset and the
-        ball's velocity (``("relative", "target_velocity")``).
+      es_inputs: inputs of the CMA-ES policy: names of ``object_features``
+        rows or scalars (``hypejax.networks.feature_indices``, e.g.
+        ``"relative"`` or ``"relative.col"``), ``"controlled"`` (the
+        source-target offset along the directions the source's options move
+        it, :func:`controlled_inputs`), or None: all. The original ball option
+        saw the ball-paddle offset and the ball's velocity.
+      es_select: which CMA-ES parameters become the option: ``"best"`` (the
+        best candidate ever evaluated: chosen on one noisy episode, so
+        optimistic) or ``"mean"`` (the search distribution's mean).
+      es_fitness: what a CMA-ES candidate is scored on: ``"reward"``, the
+        intrinsic reward of Eq. (6) summed over its episodes, or
+        ``"margin"``, the same with each rewarded interaction weighted by how
+        far inside the proximity region it happened along the source's
+        directions of motion (see ``_FixedOption``). The causal test (Eq. 8)
+        always measures the plain Eq. (6) reward.
+      es_ladder: an Occam order over policy classes (:class:`PolicyClass`,
+        simplest first): each is searched on its own frame budget and the
+        first whose options all pass Eq. (8) is kept (else the one with the
+        most passing options, the simplest on ties). Empty: one class from
+        ``es`` (``hidden``, ``max_frames``) and ``es_inputs``.
       mlp_hidden: hidden widths of the ``"mlp"`` network.
       duration, interrupt: static execution settings of the returned
         :class:`~hypejax.hierarchy.OptionSet` when it is used as a lower level.
@@ -131,6 +209,8 @@ class EvaluationConfig:
     mlp_hidden: tuple = (64, 64)
     es_inputs: tuple | None = None
     es_select: str = "best"
+    es_fitness: str = "reward"
+    es_ladder: tuple = ()
     duration: int = 1
     interrupt: bool = False
     name: str = "options"
@@ -152,16 +232,13 @@ class EvaluationConfig:
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"EvaluationConfig.{f} must be a positive int, got {v!r}")
+        if self.es_fitness not in ES_FITNESS:
+            raise ValueError(f"es_fitness must be one of {ES_FITNESS}, got {self.es_fitness!r}")
+        if not isinstance(self.es_ladder, tuple) or not all(isinstance(r, PolicyClass) for r in self.es_ladder):
+            raise TypeError(f"es_ladder must be a tuple of PolicyClass, got {self.es_ladder!r}")
         if self.es_select not in ("best", "mean"):
             raise ValueError(f"es_select must be 'best' or 'mean', got {self.es_select!r}")
-        if self.es_inputs is not None:
-            from hypejax.networks import FEATURE_NAMES
-
-            bad = [n for n in self.es_inputs if n not in FEATURE_NAMES]
-            if bad or not self.es_inputs or len(set(self.es_inputs)) != len(self.es_inputs):
-                raise ValueError(
-                    f"es_inputs must be distinct names from {FEATURE_NAMES}, got {self.es_inputs!r}"
-                )
+        _check_inputs_spec(self.es_inputs, "es_inputs")
         if not np.isfinite(self.eps_causal):
             raise ValueError(f"eps_causal must be finite, got {self.eps_causal!r}")
 
@@ -215,8 +292,8 @@ def causal_test(learned: Any, random: Any, eps_causal: Any) -> CausalResult:
 # ------------------------------------------------------------------ ES network
 class ESOptionMLP(nn.Module):
     """One option's small policy for CMA-ES: features float[..., F] ->
-    ``(logits float[..., A], value float[...] = 0)`` (one tanh hidden layer;
-    the zero value makes it a drop-in head of :class:`OptionSetPolicy`).
+    ``(logits float[..., A], value float[...] = 0)`` (one tanh hidden layer,
+    or linear with ``hidden=0``; the zero value makes it a drop-in head of :class:`OptionSetPolicy`).
 
     ``inputs`` (static): names of the ``object_features`` rows to use
     (``F`` must then be ``2 * NUM_FEATURES``); None uses all F inputs. Fewer
@@ -229,18 +306,13 @@ class ESOptionMLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         if self.inputs is not None:
-            from hypejax.networks import FEATURE_NAMES, NUM_FEATURES
-
             if x.shape[-1] != 2 * NUM_FEATURES:
                 raise ValueError(
                     f"ESOptionMLP with inputs={self.inputs} expects {2 * NUM_FEATURES} features, "
                     f"got {x.shape[-1]}"
                 )
-            rows = x.reshape(x.shape[:-1] + (NUM_FEATURES, 2))
-            x = rows[..., [FEATURE_NAMES.index(n) for n in self.inputs], :].reshape(
-                x.shape[:-1] + (2 * len(self.inputs),)
-            )
-        h = nn.tanh(nn.Dense(self.hidden, name="hidden")(x))
+            x = x[..., list(feature_indices(self.inputs))]
+        h = nn.tanh(nn.Dense(self.hidden, name="hidden")(x)) if self.hidden else x
         logits = nn.Dense(self.num_actions, name="out")(h)
         return logits, jnp.zeros(logits.shape[:-1], logits.dtype)
 
@@ -254,15 +326,23 @@ class _FixedParams:
 
 class _FixedOption(Environment):
     """An :class:`OptionEnv` whose active option is always ``params.k`` (no
-    random switching): the MDP of one option, trained alone by CMA-ES. ``features_only`` drops the one-hot prefix of the observation."""
+    random switching): the MDP of one option, trained alone by CMA-ES.
+    ``features_only`` drops the one-hot prefix of the observation. With
+    ``margin`` the reward of an interaction is scaled by how far inside the
+    proximity region of Eq. (2) it happened, ``1 - ||tar_t - src_t|| /
+    eps_prox`` (clipped to [0, 1]; 1 for an abstract source): of two
+    policies that cause the hypothesised effect equally often, the one that
+    causes it with room to spare scores higher. The offset is projected on
+    the directions the hierarchy's top-level hypotheses move the source."""
 
     params_cls = _FixedParams
     env_name = "FixedOption"
 
-    def __init__(self, inner: OptionEnv, k: Any = 0, features_only: bool = False):
+    def __init__(self, inner: OptionEnv, k: Any = 0, features_only: bool = False, margin: bool = False):
         super().__init__(obs_kind="state")
         self.inner = inner
         self.features_only = features_only
+        self.margin = margin
         self.state_cls = inner.state_cls
         self._default = _FixedParams(inner.default_params, jnp.int32(k))
 
@@ -291,6 +371,15 @@ class _FixedOption(Environment):
 
     def step_env(self, key, state, action, params):
         s, r, term, trunc, info = self.inner.step_env(key, self._fix(state, params), action, params.inner)
+        if self.margin and not params.inner.source.abstract:
+            # s.prev_src / s.prev_tar are the positions the reward was judged at.
+            rel = s.prev_tar - s.prev_src
+            if params.inner.hierarchy.depth:
+                # Only the offset the source's options can change is a margin
+                # (Breakout: the ball's height above the paddle is not).
+                M = params.inner.hierarchy.levels[-1].hypotheses.means
+                rel = (jnp.linalg.pinv(M) @ M) @ rel
+            r = r * jnp.clip(1.0 - jnp.linalg.norm(rel) / self.inner.config.eps_prox, 0.0, 1.0)
         return self._fix(s, params), r, term, trunc, info
 
     def state_obs(self, state, params):
@@ -310,11 +399,19 @@ class EvaluationResult:
     hit_learned, hit_random: float32[K] fraction of steps whose target
       displacement lay in beta_k (Eq. 5, B_k alone) under pi_k / random.
     metrics: dict of per-update arrays (PPO: [num_updates]; ES: [K, generations]).
+    extrinsic_learned, steps_learned: float32[K], the base env's reward summed
+      over the causal test's steps under pi_k with option k active, and their
+      number (the loop's stop rule can read them: no extra frames).
     frames: static int, every env frame used: training + evaluation.
     train_frames, eval_frames: static ints, the two parts of ``frames``.
     wall_time: static float, seconds.
     reason: static str, why ``option_set`` is None ("" otherwise).
     name: static label.
+    ladder: static, CMA-ES only: per policy class tried (in the Occam order
+      of ``EvaluationConfig.es_ladder``) a tuple of (field, value) pairs:
+      ``inputs``, ``hidden``, ``train_frames``, ``learned`` (Eq. 8's
+      E[g | pi_k]) and ``passed`` (options that passed); the last one tried
+      is the one returned unless an earlier one passed more options.
     """
 
     option_set: Any
@@ -323,12 +420,15 @@ class EvaluationResult:
     hit_learned: jax.Array
     hit_random: jax.Array
     metrics: dict
+    extrinsic_learned: Any = None
+    steps_learned: Any = None
     frames: int = struct.field(pytree_node=False, default=0)
     train_frames: int = struct.field(pytree_node=False, default=0)
     eval_frames: int = struct.field(pytree_node=False, default=0)
     wall_time: float = struct.field(pytree_node=False, default=0.0)
     reason: str = struct.field(pytree_node=False, default="")
     name: str = struct.field(pytree_node=False, default="")
+    ladder: tuple = struct.field(pytree_node=False, default=())
 
     def summary(self) -> dict[str, Any]:
         """Host-side dict of the figures (lists of floats)."""
@@ -346,6 +446,7 @@ class EvaluationResult:
             "eval_frames": self.eval_frames,
             "wall_time_s": round(self.wall_time, 2),
             "reason": self.reason,
+            "ladder": [dict(r) for r in self.ladder],
         }
 
 
@@ -371,6 +472,7 @@ def _empty_result(name: str, reason: str) -> EvaluationResult:
     return EvaluationResult(
         option_set=None, trained=None,
         causal=causal_test(z, z, 0.0), hit_learned=z, hit_random=z, metrics={},
+        extrinsic_learned=z, steps_learned=z,
         frames=0, train_frames=0, eval_frames=0, wall_time=0.0, reason=reason, name=name,
     )
 
@@ -386,7 +488,8 @@ def measure_options(
     num_steps: int,
     greedy: bool = False,
     use_random: Any = None,
-) -> tuple[jax.Array, jax.Array]:
+    return_extrinsic: bool = False,
+) -> tuple[jax.Array, ...]:
     """Mean intrinsic reward per step and hit rate of each option k.
 
     ``num_envs`` copies of the option MDP run ``num_steps`` steps each, the
@@ -400,6 +503,9 @@ def measure_options(
     ``use_random=True``, which lets one compiled program measure both. Returns ``(reward float32[K],
     hit float32[K])``: per-step means over the steps where k was active;
     ``hit`` is the fraction with B_k = 1 (Eq. 5, without the E and C factors).
+    With ``return_extrinsic`` also ``extrinsic float32[K]``, the base env's
+    reward summed over the steps where k was active, and ``steps
+    float32[K]``, their number (the same rollouts: no extra env steps).
     Uses ``num_envs * num_steps`` env steps.
     """
     n_act = oenv.num_actions
@@ -422,13 +528,17 @@ def measure_options(
             obs, state, r, _, _, info = oenv.step(k_env, state, a, oparams)
             onehot = jax.nn.one_hot(info["option"], K, dtype=jnp.float32)
             hit = info["hits"][info["option"]].astype(jnp.float32)
-            return (obs, state), (onehot * r, onehot * hit, onehot)
+            ext = onehot * info["extrinsic_reward"]
+            return (obs, state), (onehot * r, onehot * hit, onehot, ext)
 
         _, out = jax.lax.scan(body, (obs, state), jax.random.split(k_run, num_steps))
         return jax.tree.map(lambda x: x.sum(axis=0), out)
 
-    r, h, n = jax.vmap(one)(jax.random.split(key, num_envs))
-    n = jnp.maximum(n.sum(axis=0), 1.0)
+    r, h, n, ext = jax.vmap(one)(jax.random.split(key, num_envs))
+    steps = n.sum(axis=0)
+    n = jnp.maximum(steps, 1.0)
+    if return_extrinsic:
+        return r.sum(axis=0) / n, h.sum(axis=0) / n, ext.sum(axis=0), steps
     return r.sum(axis=0) / n, h.sum(axis=0) / n
 
 
@@ -465,7 +575,7 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
         net = OptionSetPolicy(num_options=K, policy=ESOptionMLP(num_actions=A, hidden=config.es.hidden,
                                                                   inputs=config.es_inputs))
         head = net.policy
-        fixed = _FixedOption(oenv, features_only=True)
+        fixed = _FixedOption(oenv, features_only=True, margin=config.es_fitness == "margin")
 
         def es(key, oparams, k):
             return make_es_train(config.es, fixed, _FixedParams(oparams, k), head)(key)
@@ -477,7 +587,8 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
 
     def measure(key, oparams, params, use_random):
         return measure_options(
-            key, oenv, oparams, net, params, config.eval_envs, config.eval_steps, greedy, use_random
+            key, oenv, oparams, net, params, config.eval_envs, config.eval_steps, greedy, use_random,
+            return_extrinsic=True,
         )
 
     progs["measure"] = jax.jit(measure)
@@ -556,10 +667,12 @@ def learn_option_set(
         base=env_params, hierarchy=hierarchy, source=source, target=target, hypotheses=hypotheses
     )
     oenv = OptionEnv(env, oparams, config.option_env)
-    progs = _programs(env, dataclasses.replace(config, name=""), _OEnvKey(oenv))
-    net = progs["net"]
     k_train, k_eval, k_rand = jax.random.split(key, 3)
+    eval_once = config.eval_envs * config.eval_steps
+    ladder: list[dict] = []
     if config.learner == "ppo":
+        progs = _programs(env, dataclasses.replace(config, name=""), _OEnvKey(oenv))
+        net = progs["net"]
         if init_params is None:
             # Always pass parameters, so a warm start reuses the same program.
             k_train, k_init = jax.random.split(k_train)
@@ -567,24 +680,43 @@ def learn_option_set(
         out = progs["train"](k_train, oparams, init_params)
         check_finite(out, f"option set {config.name!r} (PPO)")
         params, metrics, train_frames = out.params, out.metrics, int(out.total_env_steps)
+        r_learned, h_learned, x_learned, n_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
+        r_random, h_random, _, _ = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
+        causal = causal_test(r_learned, r_random, config.eps_causal)
+        eval_frames = 2 * eval_once
     else:
-        heads, metrics, train_frames = [], [], 0
-        for k, kk in enumerate(jax.random.split(k_train, hypotheses.num)):
-            out = progs["train"](kk, oparams, jnp.int32(k))
-            check_finite(out, f"option set {config.name!r} (CMA-ES, option {k})")
-            heads.append(out.best_params if config.es_select == "best" else out.mean_params)
-            metrics.append(out.metrics)
-            train_frames += int(out.experienced_steps)
-        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *heads)
-        params = {"params": {"options": stacked["params"]}}
-        metrics = jax.tree.map(lambda *xs: jnp.stack(xs), *metrics)
-
-    r_learned, h_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
-    r_random, h_random = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
+        rungs = config.es_ladder or (PolicyClass(config.es_inputs, config.es.hidden, config.es.max_frames),)
+        train_frames, eval_frames, best = 0, 0, None
+        r_random = h_random = None
+        for i, rung in enumerate(rungs):
+            inputs = controlled_inputs(hierarchy) if rung.inputs == "controlled" else rung.inputs
+            # Fields the programs do not read are normalised, so that equal
+            # programs are compiled once.
+            rcfg = dataclasses.replace(
+                config, name="", es_ladder=(), es_inputs=inputs, eps_causal=0.0,
+                es=dataclasses.replace(config.es, hidden=rung.hidden, max_frames=rung.max_frames),
+            )
+            progs = _programs(env, rcfg, _OEnvKey(oenv))
+            k_i = k_train if i == 0 else jax.random.fold_in(k_train, i)
+            p_i, m_i, f_i = _train_es_heads(progs, k_i, oparams, hypotheses.num, config)
+            r_l, h_l, x_l, n_l = progs["measure"](k_eval, oparams, p_i, jnp.bool_(False))
+            if r_random is None:
+                # The random policy ignores the head: measured once for all rungs.
+                r_random, h_random, _, _ = progs["measure"](k_rand, oparams, p_i, jnp.bool_(True))
+                eval_frames += eval_once
+            eval_frames += eval_once
+            train_frames += f_i
+            c_i = causal_test(r_l, r_random, config.eps_causal)
+            n_pass = int(np.asarray(c_i.passed).sum())
+            ladder.append((("inputs", inputs), ("hidden", rung.hidden), ("train_frames", f_i),
+                           ("learned", tuple(np.asarray(r_l).round(4).tolist())), ("passed", n_pass)))
+            if best is None or n_pass > best[0]:
+                best = (n_pass, progs["net"], p_i, m_i, r_l, h_l, x_l, n_l, c_i)
+            if n_pass == hypotheses.num:
+                break
+        _, net, params, metrics, r_learned, h_learned, x_learned, n_learned, causal = best
     if not (np.isfinite(np.asarray(r_learned)).all()):
         raise FloatingPointError(f"option set {config.name!r}: non-finite intrinsic return")
-    causal = causal_test(r_learned, r_random, config.eps_causal)
-    eval_frames = 2 * config.eval_envs * config.eval_steps
 
     trained = hier.option_set(
         source, target, hypotheses, net, params, oenv.num_actions,
@@ -602,10 +734,28 @@ def learn_option_set(
     return EvaluationResult(
         option_set=confirmed, trained=trained, causal=causal,
         hit_learned=h_learned, hit_random=h_random, metrics=metrics,
+        extrinsic_learned=x_learned, steps_learned=n_learned,
         frames=int(train_frames + eval_frames), train_frames=int(train_frames),
         eval_frames=int(eval_frames), wall_time=time.perf_counter() - t0,
-        reason=reason, name=config.name,
+        reason=reason, name=config.name, ladder=tuple(ladder),
     )
+
+
+def _train_es_heads(progs: dict, key: jax.Array, oparams: OptionEnvParams, K: int,
+                    config: EvaluationConfig) -> tuple[Any, dict, int]:
+    """K independent CMA-ES searches (one per option) with one compiled
+    program; returns the stacked ``OptionSetPolicy`` params, the stacked
+    metrics ``[K, generations]`` and the experienced frames."""
+    heads, metrics, frames = [], [], 0
+    for k, kk in enumerate(jax.random.split(key, K)):
+        out = progs["train"](kk, oparams, jnp.int32(k))
+        check_finite(out, f"option set {config.name!r} (CMA-ES, option {k})")
+        heads.append(out.best_params if config.es_select == "best" else out.mean_params)
+        metrics.append(out.metrics)
+        frames += int(out.experienced_steps)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *heads)
+    return ({"params": {"options": stacked["params"]}}, jax.tree.map(lambda *xs: jnp.stack(xs), *metrics),
+            frames)
 
 
 # ================================================================== pipelines
@@ -736,23 +886,40 @@ def _breakout_defaults() -> PipelineConfig:
     )
     high = EvaluationConfig(
         learner="es",
-        # The original ball option: CMA-ES, population 10, MLP 64 hidden, on
-        # the ball-paddle offset and the ball's velocity. An episode ends when
-        # the ball is lost, so a candidate's fitness is the bounces it makes
-        # before its first miss and its frames are the play it got; the search
-        # stops at 40k frames of that experience.
-        es=ESConfig(population_size=10, num_generations=40, episodes_per_candidate=2,
-                    episode_length=1000, sigma0=1.0, hidden=64, max_frames=40_000),
-        es_inputs=("relative", "target_velocity"),
-        # rel_scale 10 px: with /84 the offset that decides left vs right is
-        # ~0.05 and random MLPs ignore it. Paddle options run greedily, as at
-        # test time.
+        # The ball option: CMA-ES over the paddle options, one search per
+        # option (the original: population 10, an MLP with 64 hidden units).
+        # An episode ends when the ball is lost, so a candidate's fitness is
+        # the bounces it makes before its first miss and its frames are the
+        # play it got. Policy classes in an Occam order, simplest first: a
+        # linear policy on the offset along the paddle's directions of motion
+        # (the column offset: read from the paddle options' hypotheses), then
+        # a linear one on the offset and the ball's velocity, then the
+        # original MLP on every feature; each on its own budget, the first
+        # that passes Eq. (8) is kept. Candidates play one short episode
+        # each, on their own start states (common random numbers let one
+        # spawn decide a whole generation), and bounces are weighted by how
+        # centred on the paddle they are: every never-missing policy scores
+        # alike on survival or bounces, but only centred ones clear the wall
+        # (off-centre ones send the ball into loops that hit no block).
+        es=ESConfig(population_size=10, num_generations=200, episodes_per_candidate=1,
+                    episode_length=200, sigma0=1.0, hidden=0, common_random_numbers=False,
+                    max_frames=10_000),
+        es_ladder=(PolicyClass("controlled", 0, 10_000),
+                   PolicyClass(("relative", "target_velocity"), 0, 10_000),
+                   PolicyClass(None, 64, 40_000)),
+        es_select="mean", es_fitness="margin",
+        # rel_scale 1: the offset in pixels, so that a random linear policy's
+        # decision boundary (-b / w) lies within a few pixels of "ball above
+        # the paddle" and CMA-ES starts among centred trackers. Paddle options
+        # run greedily, as at test time.
         option_env=OptionEnvConfig(switch_every=1000, eps_prox=8.0, use_changepoint=True,
-                                   rel_scale=10.0, greedy_below=True, end_on_life_loss=True),
+                                   rel_scale=1.0, greedy_below=True, end_on_life_loss=True),
         eps_causal=0.002, eval_envs=4, eval_steps=1000, name="ball",
     )
     return PipelineConfig(
-        random_frames=2000, random_hold=9.0, option_frames=20_000, option_hold=5.0,
+        # 6k frames of random paddle options give the ball proposal ~60
+        # bounces (the loop records as many).
+        random_frames=2000, random_hold=9.0, option_frames=6000, option_hold=5.0,
         low=low, high=high,
         low_proposal=ProposalConfig(min_count=15),
         # One ball option, "bounce off the paddle" (the original's): the four

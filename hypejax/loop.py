@@ -77,9 +77,11 @@ __all__ = [
     "object_positions",
     "load_hierarchy",
     "PERCEPTIONS",
+    "reward_lower_bound",
 ]
 
 PERCEPTIONS = ("pixels", "state")
+STOP_RULES = ("score", "evaluation")
 LOG_NAME = "metrics.jsonl"
 
 
@@ -141,6 +143,19 @@ class HyPEConfig:
         score_greedy: every level acts by argmax when scoring (and in the
             experiments' final test): the Breakout ball option was optimised
             by CMA-ES as an argmax policy over greedy paddle options.
+        stop_rule: how "an option earns high extrinsic reward" is decided.
+            ``"score"``: hold each new top option for ``score_envs`` episodes
+            of ``score_steps`` steps (frames charged to ``score``).
+            ``"evaluation"``: read the extrinsic reward that the causal
+            test's own rollouts of each confirmed option collected (Eq. 8
+            runs pi_k anyway; no extra frames) and stop when a one-sided
+            lower confidence bound on its reward per step, times
+            ``score_steps``, reaches ``reward_threshold``. The bound treats
+            the reward as Poisson counts (``n - stop_z sqrt(n)`` over the
+            steps): with ``stop_z`` 1.645 an option whose true rate is at
+            the threshold stops the loop in about 5% of tests. The random
+            policy's score is then read from the random data D.
+        stop_z: the bound's z (see ``stop_rule``).
         frame_budget: stop before a stage once this many env frames are spent.
         max_iterations: most option sets tried (evaluations) in one run.
         max_retries: when every source has been tried since the last
@@ -173,12 +188,18 @@ class HyPEConfig:
     score_envs: int = 8
     score_steps: int = 2000
     score_greedy: bool = False
+    stop_rule: str = "score"
+    stop_z: float = 1.645
     frame_budget: int = 200_000
     max_iterations: int = 6
     max_retries: int = 0
     max_stages: int | None = None
 
     def __post_init__(self) -> None:
+        if self.stop_rule not in STOP_RULES:
+            raise ValueError(f"HyPEConfig.stop_rule must be one of {STOP_RULES}, got {self.stop_rule!r}")
+        if not (np.isfinite(self.stop_z) and self.stop_z >= 0):
+            raise ValueError(f"HyPEConfig.stop_z must be a finite number >= 0, got {self.stop_z!r}")
         if self.perception not in PERCEPTIONS:
             raise ValueError(f"HyPEConfig.perception must be one of {PERCEPTIONS}, got {self.perception!r}")
         for name in ("random_frames", "record_frames", "score_envs", "score_steps", "frame_budget", "max_iterations"):
@@ -249,9 +270,9 @@ def _eval_config(env: str, level: int, quick: bool, name: str, eps_prox: float |
         total = min(cfg.ppo.total_timesteps, 4096 if level == 1 else 16_384)
         return dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, total_timesteps=total),
                                    eval_envs=4, eval_steps=min(cfg.eval_steps, 100 if level == 1 else 200))
-    es = dataclasses.replace(cfg.es, num_generations=8, episodes_per_candidate=1, episode_length=300,
-                             max_frames=10_000)
-    return dataclasses.replace(cfg, es=es, eval_envs=4, eval_steps=300)
+    # CMA-ES: the same policy classes and causal test on half the search budgets.
+    ladder = tuple(dataclasses.replace(r, max_frames=r.max_frames // 2) for r in cfg.es_ladder)
+    return dataclasses.replace(cfg, es_ladder=ladder)
 
 
 def _reward_eval_config(quick: bool):
@@ -301,9 +322,11 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
                                           rank="lift", max_hypotheses=1)),
             evaluation=(_eval_config("breakout", 1, quick, "paddle-level"),
                         _eval_config("breakout", 2, quick, "ball-level", obj.eps_prox)),
-            # Blocks in a score_steps game: random play ~1, a tracker 17-29.
+            # Blocks per score_steps steps: random play ~1, a tracker 17-29.
             reward_threshold=5.0 if quick else 10.0,
-            # Scoring an option costs score_envs x score_steps frames (counted).
+            # Read from the causal test's rollouts of each option (no extra
+            # frames), with a 5% one-sided error bound.
+            stop_rule="evaluation",
             score_envs=2 if not quick else 4,
             score_greedy=True,
             score_steps=400 if quick else 1000,
@@ -345,6 +368,17 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
             max_iterations=3 if quick else 6,
         )
     raise ValueError(f"no preset for env {env!r}; expected 'breakout' or 'pusher'")
+
+
+def reward_lower_bound(total: Any, steps: Any, z: float) -> np.ndarray:
+    """One-sided lower confidence bound on a reward rate per step, treating
+    the summed reward as a Poisson count: ``max(n - z sqrt(n), 0) / steps``
+    (float64[K] for ``total`` and ``steps`` float[K]; 0 where no step was
+    seen). With z = 1.645 a true rate at the bound is overestimated in ~5% of
+    draws (normal approximation; conservative for counts above ~10)."""
+    n = np.maximum(np.asarray(total, np.float64), 0.0)
+    steps = np.asarray(steps, np.float64)
+    return np.where(steps > 0, np.maximum(n - z * np.sqrt(n), 0.0) / np.maximum(steps, 1.0), 0.0)
 
 
 def config_hash(config: HyPEConfig) -> str:
@@ -786,17 +820,22 @@ class _Loop:
         self.new_data = data
         self.data_chunks.append(data)
         self.charge("random_data", cfg.random_frames)
-        # The random policy's extrinsic score: the curve's first point and the
-        # baseline the termination test is read against.
-        sc = score_options(self.env, self.env_params, k_score, self.hier, cfg.score_envs, cfg.score_steps,
-                           random_policy=True)
-        frames = cfg.score_envs * cfg.score_steps
-        self.charge("score", frames)
+        # The random policy's extrinsic score: the curve's first point.
+        if cfg.stop_rule == "evaluation":
+            # Read from D itself (random play): no extra frames.
+            sc = np.asarray([float(data["reward"].sum()) / cfg.random_frames * cfg.score_steps])
+            frames = 0
+        else:
+            sc = score_options(self.env, self.env_params, k_score, self.hier, cfg.score_envs, cfg.score_steps,
+                               random_policy=True)
+            frames = cfg.score_envs * cfg.score_steps
+            self.charge("score", frames)
         self.s["curve"].append([self.total_frames(), float(sc.mean())])
         self.emit("random_data", frames=cfg.random_frames, hold_mean=cfg.hold_mean,
                   reward_sum=float(data["reward"].sum()), episodes=int(data["done"].sum()),
                   random_score=float(sc.mean()), score_frames=frames)
-        self.say(f"random data: {cfg.random_frames} frames, random score {sc.mean():.3f} per episode")
+        unit = "per episode" if cfg.stop_rule == "score" else f"per {cfg.score_steps} steps"
+        self.say(f"random data: {cfg.random_frames} frames, random score {sc.mean():.3f} {unit}")
         self.s["phase"] = "discover"
         self.s["source_ptr"] = 0
         return self._done_stage("random", t0, cfg.random_frames + frames)
@@ -1051,16 +1090,18 @@ class _Loop:
             self.perceptions.append(tar_p)
             self.s["objects"].append({"name": cand["name"], "source": src_name, "level": level,
                                       "f1": cand["f1"], "perception": cand["perception"]})
-            score_frames = self._add_level(out.option_set, cand["name"], src_name, cand["name"], level)
+            score_frames = self._add_level(out, cand["name"], src_name, cand["name"], level)
         if self.s["phase"] != "done" and self.s["iterations"] >= cfg.max_iterations:
             self.finish(f"iteration limit ({cfg.max_iterations} evaluations) reached")
         return self._done_stage(name, t0, frames + score_frames)
 
-    def _add_level(self, option_set: hi.OptionSet, name: str, src_name: str, tar_name: str, level: int,
+    def _add_level(self, out: Any, name: str, src_name: str, tar_name: str, level: int,
                    kind: str = "object") -> int:
-        """Put a confirmed option set on top of H, score its options on the
-        extrinsic reward (frames charged) and decide: stop on high reward,
-        else record data with the new options. Returns the scoring frames."""
+        """Put the confirmed option set of the evaluation ``out`` on top of H,
+        score its options on the extrinsic reward (``HyPEConfig.stop_rule``)
+        and decide: stop on high reward, else record data with the new
+        options. Returns the scoring frames (0 with the "evaluation" rule)."""
+        option_set = out.option_set
         cfg = self.config
         oset = dataclasses.replace(option_set, name=name)
         self.hier = self.hier.add(oset)
@@ -1073,20 +1114,32 @@ class _Loop:
             "hyp_diag": [list(x) for x in oset.hypotheses.diagnostics],
         })
         # Does an option of the new top level earn high extrinsic reward?
-        sc = score_options(self.env, self.env_params, jax.random.fold_in(self.stage_key(), 1), self.hier,
-                           cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
-        score_frames = self.hier.num_top * cfg.score_envs * cfg.score_steps
-        self.charge("score", score_frames)
+        if cfg.stop_rule == "evaluation":
+            keep = np.asarray(out.causal.passed)
+            ext, steps = np.asarray(out.extrinsic_learned)[keep], np.asarray(out.steps_learned)[keep]
+            sc = ext / np.maximum(steps, 1.0) * cfg.score_steps
+            bound = reward_lower_bound(ext, steps, cfg.stop_z) * cfg.score_steps
+            score_frames = 0
+        else:
+            sc = score_options(self.env, self.env_params, jax.random.fold_in(self.stage_key(), 1), self.hier,
+                               cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
+            bound = sc
+            score_frames = self.hier.num_top * cfg.score_envs * cfg.score_steps
+            self.charge("score", score_frames)
         best = float(sc.max())
+        best_bound = float(bound.max())
         self.s["curve"].append([self.total_frames(), best])
         self.emit("added", object=name, kind=kind, level=level, num_options=oset.num_options,
                   extrinsic_per_option=sc.round(4).tolist(), best=best, threshold=cfg.reward_threshold,
-                  score_frames=score_frames)
+                  score_frames=score_frames, stop_rule=cfg.stop_rule,
+                  lower_bound_per_option=np.asarray(bound).round(4).tolist())
         self.say(f"added level {level} ({name}, {oset.num_options} options); extrinsic score "
-                 f"per option {sc.round(2).tolist()} vs threshold {cfg.reward_threshold}")
+                 f"per option {sc.round(2).tolist()} (lower bound {np.asarray(bound).round(2).tolist()}) "
+                 f"vs threshold {cfg.reward_threshold}")
         self._clear_candidate()
-        if best >= cfg.reward_threshold:
-            self.finish(f"option of {name} earns extrinsic {best:.3f} >= {cfg.reward_threshold}", True)
+        if best_bound >= cfg.reward_threshold:
+            what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
+            self.finish(f"option of {name} {what} {best_bound:.3f} >= {cfg.reward_threshold}", True)
         else:
             self.s["phase"] = "record"
         return score_frames
@@ -1187,7 +1240,7 @@ class _Loop:
             self._clear_candidate()
             self._sources_exhausted("reward option set failed the causal test")
         else:
-            score_frames = self._add_level(out.option_set, "reward", cand["source"], cand["target"], level,
+            score_frames = self._add_level(out, "reward", cand["source"], cand["target"], level,
                                            kind="reward")
         if self.s["phase"] != "done" and self.s["iterations"] >= cfg.max_iterations:
             self.finish(f"iteration limit ({cfg.max_iterations} evaluations) reached")

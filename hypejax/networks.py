@@ -26,6 +26,28 @@ from hypejax.initializers import orthogonal
 # Order of the features psi_l in :func:`object_features`.
 FEATURE_NAMES = ("source", "target", "relative", "source_velocity", "target_velocity")
 NUM_FEATURES = len(FEATURE_NAMES)
+COORDINATES = ("row", "col")
+# One name per scalar of the flattened features, e.g. "relative.col".
+SCALAR_NAMES = tuple(f"{f}.{c}" for f in FEATURE_NAMES for c in COORDINATES)
+
+
+def feature_indices(names: Sequence[str]) -> tuple[int, ...]:
+    """Positions in the flattened :func:`object_features` (float[2L]) of the
+    named inputs: a feature row (``"relative"``: both coordinates) or one
+    scalar (``"relative.col"``). Raises ValueError on an unknown or repeated
+    name."""
+    idx: list[int] = []
+    for n in names:
+        if n in FEATURE_NAMES:
+            i = FEATURE_NAMES.index(n)
+            idx += [2 * i, 2 * i + 1]
+        elif n in SCALAR_NAMES:
+            idx.append(SCALAR_NAMES.index(n))
+        else:
+            raise ValueError(f"unknown feature {n!r}; expected one of {FEATURE_NAMES} or {SCALAR_NAMES}")
+    if not idx or len(set(idx)) != len(idx):
+        raise ValueError(f"features must name distinct inputs, got {tuple(names)!r}")
+    return tuple(idx)
 
 
 def object_features(

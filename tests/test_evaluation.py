@@ -253,3 +253,81 @@ def test_extrinsic_scores_of_held_options():
     assert ret.shape == won.shape == (8,) and set(np.unique(ret)) <= {0.0, 1.0}
     np.testing.assert_array_equal(ret > 0, won)
     assert ev.pusher_success_rate(jax.random.key(1), H.hierarchy(5), None, 8, greedy=False) == won.mean()
+
+
+# ------------------------------------------------------------------ Occam order
+def test_feature_indices_name_rows_and_scalars():
+    from hypejax.networks import SCALAR_NAMES, feature_indices
+
+    assert feature_indices(("relative",)) == (4, 5)
+    assert feature_indices(("relative.col", "source.row")) == (5, 0)
+    assert len(SCALAR_NAMES) == 10 and SCALAR_NAMES[5] == "relative.col"
+    with pytest.raises(ValueError, match="unknown feature"):
+        feature_indices(("relative.z",))
+    with pytest.raises(ValueError, match="distinct"):
+        feature_indices(("relative", "relative.row"))
+    # The scalar picks the same column as its row does.
+    x = jnp.arange(10.0)
+    sub = ev.ESOptionMLP(num_actions=2, hidden=0, inputs=("relative.col",))
+    p = sub.init(jax.random.key(0), x)
+    assert p["params"]["out"]["kernel"].shape == (1, 2)  # linear: no hidden layer
+    np.testing.assert_allclose(sub.apply(p, x)[0], x[5] * p["params"]["out"]["kernel"][0] + p["params"]["out"]["bias"])
+
+
+def test_controlled_inputs_follow_the_source_options(tiny_result):
+    h = H.hierarchy(5)
+    assert ev.controlled_inputs(h) == ("relative",)
+    oset = tiny_result.trained  # GRIPPER: moves along rows only
+    assert ev.controlled_inputs(h.add(oset)) == ("relative.row",)
+    cols = oset.replace(hypotheses=make_hypotheses([[0, 0], [0, -2], [0, 2]], 0.5))
+    assert ev.controlled_inputs(h.add(cols)) == ("relative.col",)
+    both = oset.replace(hypotheses=make_hypotheses([[0, 0], [3, 0], [0, 3]], 0.5))
+    assert ev.controlled_inputs(h.add(both)) == ("relative",)
+
+
+def test_policy_class_validated():
+    with pytest.raises(ValueError, match="PolicyClass.inputs"):
+        ev.PolicyClass(inputs=("ball",))
+    with pytest.raises(ValueError, match="hidden"):
+        ev.PolicyClass(hidden=-1)
+    with pytest.raises(ValueError, match="max_frames"):
+        ev.PolicyClass(max_frames=0)
+    with pytest.raises(TypeError, match="es_ladder"):
+        ev.EvaluationConfig(es_ladder=({"hidden": 0},))
+    with pytest.raises(ValueError, match="es_fitness"):
+        ev.EvaluationConfig(es_fitness="blocks")
+
+
+def _ladder_run(pusher, eps_causal):
+    env, params = pusher
+    cfg = dataclasses.replace(
+        TINY, learner="es", eps_causal=eps_causal, es_select="mean", es_fitness="margin",
+        es=ESConfig(population_size=4, num_generations=4, episodes_per_candidate=1, episode_length=8),
+        es_ladder=(ev.PolicyClass("controlled", 0, 30), ev.PolicyClass(None, 4, 30)),
+    )
+    hyps = make_hypotheses([[-3, 0], [3, 0]], 0.5)
+    return ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
+                               H.state_slice(0), hyps, cfg)
+
+
+def test_occam_ladder_stops_at_the_simplest_class_that_passes(pusher):
+    once = TINY.eval_envs * TINY.eval_steps
+    passed = _ladder_run(pusher, -1.0)  # every option passes Eq. (8)
+    assert [dict(r)["hidden"] for r in passed.ladder] == [0]
+    assert dict(passed.ladder[0])["inputs"] == ("relative",)  # primitive source: no learned motion
+    # One search budget (a generation may overrun it), one learned and one random measurement.
+    assert passed.eval_frames == 2 * once
+    assert passed.frames == passed.train_frames + passed.eval_frames
+    assert 30 <= passed.train_frames <= 2 * 2 * (4 + 1) * 8
+    assert passed.trained.policy.policy.hidden == 0 and passed.option_set is not None
+
+    failed = _ladder_run(pusher, 1e6)  # nothing passes: every class is tried, in order
+    rungs = [dict(r) for r in failed.ladder]
+    assert [r["hidden"] for r in rungs] == [0, 4]
+    assert failed.train_frames == sum(r["train_frames"] for r in rungs)
+    # The random policy is measured once for all classes.
+    assert failed.eval_frames == 3 * once
+    assert failed.option_set is None
+    # On a tie (no class passed) the simplest is returned.
+    assert failed.trained.policy.policy.hidden == 0
+    assert failed.summary()["ladder"][1]["hidden"] == 4

@@ -84,7 +84,7 @@ def test_quick_preset_to_the_end(tmp_path, mod, env_key, extra):
 
 
 @pytest.mark.slow
-def test_full_breakout_loop_finds_paddle_then_ball_and_beats_flat_baselines(tmp_path):
+def test_full_breakout_loop_reaches_the_papers_score_from_pixels(tmp_path):
     """The full (non-quick) loop from pixels, seed 0: its first object is the
     paddle and its second the ball (graded against ground truth by this test
     only), and its final policy scores above random play and flat PPO given
@@ -102,6 +102,9 @@ def test_full_breakout_loop_finds_paddle_then_ball_and_beats_flat_baselines(tmp_
     flat = {m: baselines.run_baseline(m, "breakout", jax.random.PRNGKey(0), cfg)["score"]
             for m in ("random", "ppo-state")}
     assert res["score"] > 2 * max(flat.values()) and res["score"] >= 10, (res["score"], flat)
+    # The paper's result (Table II): 244 blocks per 5-ball game within 55.5k
+    # frames, every frame any stage used counted.
+    assert res["frames"] <= 55_500 and res["score"] >= 244, (res["frames"], res["score"])
 
 
 @pytest.mark.slow

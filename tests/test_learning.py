@@ -78,12 +78,18 @@ def test_breakout_ball_option(breakout):
     assert b["num_hypotheses"] >= 1 and np.any(means[:, 0] < -0.5), means
     assert any(b["passed"]), b
     assert h.depth == 2
-    # CMA-ES stops at the first generation past its 40k-frame budget.
-    assert b["train_frames"] <= 40_000 + 11 * 2 * 1000, b["train_frames"]
+    # The Occam order stops at its first class: a linear policy on the
+    # column offset (the paddle options move the paddle along columns), on
+    # its 10k-frame budget (the last generation may overrun it by <= 10 x 200).
+    assert [r["inputs"] for r in b["ladder"]] == [("relative.col",)], b["ladder"]
+    assert b["train_frames"] <= 10_000 + 10 * 200, b["train_frames"]
+    # The paper's 244 blocks per 5-ball game within 40k frames in all
+    # (random data, paddle options, the ball's proposal data, its search and
+    # both causal tests). Measured (seeds 0-4, 20k-step games, 2026-12-16):
+    # 259-364; random paddle options ~0.5-1.9.
+    assert rep["total_frames"] <= 40_000, rep["total_frames"]
     x = rep["extrinsic"]
-    # Measured (seeds 0-4, 20k-step games): 79-316 blocks per 5-ball game,
-    # random paddle options ~0.5; a tracker that never misses ~300.
-    assert max(x["blocks_per_game_options"]) >= 50.0, x
+    assert max(x["blocks_per_game_options"]) >= 244.0, x
     assert max(x["blocks_per_game_options"]) > 20.0 * x["blocks_per_game_random"], x
 
 

@@ -318,3 +318,30 @@ def test_reward_evaluation_is_validated():
         tiny_pusher(reward_evaluation="ppo")
     with pytest.raises(ValueError, match="null_tol"):
         tiny_pusher(null_tol=-1.0)
+
+
+def test_reward_lower_bound():
+    lb = loop.reward_lower_bound([100.0, 0.0, 4.0], [1000.0, 50.0, 0.0], 1.645)
+    np.testing.assert_allclose(lb, [(100 - 1.645 * 10) / 1000, 0.0, 0.0])
+    assert loop.reward_lower_bound([100.0], [1000.0], 0.0)[0] == pytest.approx(0.1)
+    # More evidence at the same rate gives a tighter (higher) bound.
+    assert loop.reward_lower_bound([400.0], [4000.0], 1.645)[0] > lb[0]
+    with pytest.raises(ValueError, match="stop_rule"):
+        tiny_pusher(stop_rule="games")
+    with pytest.raises(ValueError, match="stop_z"):
+        tiny_pusher(stop_z=-1.0)
+
+
+def test_evaluation_stop_rule_reads_the_causal_rollouts_and_charges_no_frames(tmp_path):
+    # threshold 0: the first added level stops the loop on its causal test's reward.
+    cfg = tiny_pusher(max_stages=5, stop_rule="evaluation", reward_threshold=0.0, stop_z=0.0)
+    env, _ = envs.make("Pusher")
+    res = loop.run(env, cfg, jax.random.PRNGKey(3), run_dir=tmp_path, verbose=False)
+    assert res.finished and res.success and "lower bound" in res.reason
+    assert "score" not in res.ledger  # nothing was played for the stop decision
+    # Every frame charged once: the ledger equals the stages' own frames.
+    assert res.frames == sum(res.ledger.values()) == sum(s["frames"] for s in res.stages)
+    added = [r for r in res.log if r["event"] == "added"][0]
+    assert added["stop_rule"] == "evaluation" and added["score_frames"] == 0
+    ev_rec = [r for r in res.log if r["event"] == "evaluation"][0]
+    assert res.ledger[[k for k in res.ledger if k.startswith("evaluate_")][0]] == ev_rec["frames"]
