@@ -102,9 +102,12 @@ class ProposalConfig:
       weight_concentration_prior: the DP concentration gamma (None: sklearn's
         default 1 / n_components).
       max_hypotheses: keep only this many of the kept clusters, the first
-        in ``rank`` order (None: all). Tolerances are computed before the cut,
-        so with ``disjoint`` a kept option's termination set still stops
-        halfway to a dropped cluster. The paper's Breakout ended with one ball
+        in ``rank`` order (None: all). With ``disjoint`` the tolerances are
+        recomputed after the cut, against the kept clusters only: a cap set
+        halfway to a dropped cluster can leave a kept cluster's tolerance
+        below the spread of its own points, a hypothesis no transition
+        fulfils (the ball's bounces off the paddle, (-1|-2, +-1) px, in one
+        cluster at (-1.4, 0.1) capped to 0.7 px by a neighbour). The paper's Breakout ended with one ball
         option, "bounce off the paddle", because bounces were too rare to split.
       rank: order of the hypotheses: ``"count"`` (most correlated
         interactions first) or ``"lift"``: how much more often the target's
@@ -181,13 +184,23 @@ def _tolerances(means: np.ndarray, var: np.ndarray, config: ProposalConfig) -> n
 def cluster_displacements(
     displacements: Any, config: ProposalConfig, seed: int
 ) -> Hypotheses:
+    """DP-GMM clustering of displacement vectors float[N, D] (Sec. III.B); see
+    ``_cluster``."""
+    return _cluster(displacements, config, seed)[0]
+
+
+def _cluster(
+    displacements: Any, config: ProposalConfig, seed: int
+) -> tuple[Hypotheses, np.ndarray | None]:
     """DP-GMM clustering of displacement vectors float[N, D] (Sec. III.B).
 
     The DP-GMM decides the partition (``predict``); each kept cluster's mean
     and variance are the empirical moments of its points. (The variational
     posterior means are shrunk towards the global mean by
     beta0 / (beta0 + n_k), a bias of ~0.1 px for clusters of 15 points.)
-    Clusters are sorted by count (descending), ties by mean.
+    Clusters are sorted by count (descending), ties by mean. Returns the
+    hypotheses and the clusters' per-dimension variances float[K, D] (None
+    when there are none).
     """
     x = np.asarray(displacements, dtype=np.float64)
     if x.ndim != 2:
@@ -195,13 +208,13 @@ def cluster_displacements(
     n, dim = x.shape
     diag: dict[str, Any] = {"num_points": int(n)}
     if n == 0:
-        return _empty(dim, "no correlated interactions (e * c is never 1)", diag)
+        return _empty(dim, "no correlated interactions (e * c is never 1)", diag), None
     if n < config.min_count:
         return _empty(
             dim,
             f"only {n} correlated interactions, fewer than min_count={config.min_count}",
             diag,
-        )
+        ), None
     # Pixel-quantised displacements repeat a lot; more components than
     # distinct points only makes the k-means initialisation degenerate.
     n_distinct = len(np.unique(x, axis=0))
@@ -232,16 +245,22 @@ def cluster_displacements(
             dim,
             f"{len(ids)} clusters of {n} points, none with >= min_count={config.min_count}",
             diag,
-        )
+        ), None
     ids, counts = ids[keep], counts[keep]
     means = np.stack([x[labels == i].mean(axis=0) for i in ids])
     var = np.stack([x[labels == i].var(axis=0) for i in ids])
     order = np.lexsort(tuple(means.T[::-1]) + (-counts,))
     means, var, counts = means[order], var[order], counts[order]
-    eps = _tolerances(means, var, config)
+    return _hypotheses(means, var, counts, config, diag), var
+
+
+def _hypotheses(means: np.ndarray, var: np.ndarray, counts: np.ndarray, config: ProposalConfig,
+                diag: dict) -> Hypotheses:
+    """Hypotheses of the clusters (means, per-dim variances, counts), their
+    tolerances from ``_tolerances``."""
     return Hypotheses(
         means=jnp.asarray(means, jnp.float32),
-        eps=jnp.asarray(eps, jnp.float32),
+        eps=jnp.asarray(_tolerances(means, var, config), jnp.float32),
         counts=jnp.asarray(counts, jnp.int32),
         reason="",
         diagnostics=tuple(sorted(diag.items())),
@@ -313,7 +332,7 @@ def propose(
                 f"source {src.shape} and target {tar.shape} must have the same shape"
             )
     disp = correlated_displacements(tar, changepoints, eligible)
-    hyps = cluster_displacements(disp, config, seed)
+    hyps, var = _cluster(disp, config, seed)
     diag = hyps.diag()
     diag["num_changepoints"] = int(np.asarray(changepoints).sum())
     diag["num_eligible"] = int(np.asarray(eligible).sum())
@@ -330,11 +349,17 @@ def propose(
             order = np.argsort(-lift, kind="stable")
             means, eps, counts, lift = means[order], eps[order], counts[order], lift[order]
             diag["lift"] = tuple(round(float(x), 3) for x in lift)
+            var = var[order]
         if config.max_hypotheses is not None and len(counts) > config.max_hypotheses:
             diag["num_truncated"] = int(len(counts) - config.max_hypotheses)
-            means, eps, counts = (a[: config.max_hypotheses] for a in (means, eps, counts))
+            means, eps, counts, var = (a[: config.max_hypotheses] for a in (means, eps, counts, var))
             if "lift" in diag:
                 diag["lift"] = diag["lift"][: config.max_hypotheses]
+            # The disjoint cap was set against clusters that are no longer
+            # hypotheses; against them a kept cluster's tolerance can fall
+            # below the spread of its own points (a bounce cluster at
+            # (-1.4, 0.1) px whose points sit at (-1|-2, +-1) matched none).
+            eps = _tolerances(means, var, config)
         hyps = hyps.replace(means=jnp.asarray(means, jnp.float32), eps=jnp.asarray(eps, jnp.float32),
                             counts=jnp.asarray(counts, jnp.int32))
     return hyps.replace(diagnostics=tuple(sorted(diag.items())))

@@ -1,5 +1,7 @@
 """Hypothesis proposal (Sec. III.B, Eq. 5) and the reward hypothesis (Sec. IV.A)."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -272,3 +274,25 @@ def test_rank_by_lift_prefers_what_only_the_source_causes():
     assert both.num == 2 and sorted(np.asarray(both.counts).tolist()) == [25, 40]
     with pytest.raises(ValueError, match="rank"):
         ProposalConfig(rank="size")
+
+
+def test_truncated_hypotheses_tolerances_cover_their_own_points():
+    # A bounce-like cluster (four grid displacements ~1 px from its mean)
+    # next to a smaller cluster 2 px away: capped against that neighbour,
+    # the bounce cluster's tolerance would be 1 px and match none of its
+    # own points. Kept alone (max_hypotheses=1), it is capped by no one.
+    pts = [[-1, -1], [-1, 1], [-2, -1], [-2, 1]] * 12 + [[0.5, 0.0]] * 20
+    disp = np.asarray(pts, np.float64)
+    tar = np.concatenate([np.zeros((1, 2)), np.cumsum(disp, axis=0)])
+    c = np.ones(len(tar), bool)
+    cfg = ProposalConfig(n_components=2, min_count=5, max_hypotheses=1)
+    capped_all = propose(None, tar, c, c, dataclasses.replace(cfg, max_hypotheses=None), seed=0)
+    kept = propose(None, tar, c, c, cfg, seed=0)
+    free = propose(None, tar, c, c, dataclasses.replace(cfg, disjoint=False), seed=0)
+    assert capped_all.num == 2 and kept.num == 1
+    np.testing.assert_allclose(kept.means, free.means)
+    np.testing.assert_allclose(kept.eps, free.eps)
+    m, eps = np.asarray(kept.means[0]), float(kept.eps[0])
+    own = np.asarray(pts[:48], np.float64)
+    assert np.all(np.linalg.norm(own - m, axis=1) <= eps), (m, eps)
+    assert float(capped_all.eps[0]) < eps  # the cap against the neighbour was what hid them
