@@ -15,12 +15,12 @@ test score, and writes one run directory ``OUT/<env>-<method>-s<seed>/`` with
 * ``ppo-state``: flat PPO with an MLP on the true state (``Breakout-state`` /
   ``Pusher``, positions divided by 84 px, Breakout velocities by 2 px/step).
 * ``cmaes``: the paper's "Base": CMA-ES (evosax, via :mod:`hypejax.es_policy`;
-  population 10, MLP with 64 tanh units, greedy actions, initial step size
-  1.0: with 0.5 one of 3 seeds had found no ball-tracking policy after 10
-  generations, with 1.0 none) on the true state
-  features ball - paddle, ball velocity, ball position, paddle position
-  (:class:`ObsWrapper` kind ``"breakout-features"``). On the pusher the same
-  learner runs on the scaled state.
+  population 10, a linear policy, greedy actions, initial step size 1.0, one
+  200-step game per candidate on its own start state, the search mean
+  tested) on the true state features ball - paddle (pixels), ball velocity,
+  ball position, paddle position (:class:`ObsWrapper` kind
+  ``"breakout-features"``). On the pusher the same learner runs on the
+  scaled state.
 * ``random``: uniformly random primitive actions.
 
 Scores: Breakout: blocks hit per 5-ball game (the paper's metric; a game also
@@ -118,8 +118,9 @@ class ObsWrapper(Environment):
         Pusher-pixels); at a reset every slot holds the first frame.
       * ``"scaled"``: a state vector times ``scale`` (float32[D]).
       * ``"breakout-features"``: from ``Breakout-state``'s (paddle r, c, ball
-        r, c, ball vr, vc): [ball - paddle (2) / 10, velocity (2) / 2, ball (2)
-        / 84, paddle (2) / 84], float32[8] (the paper's Base inputs), pixels.
+        r, c, ball vr, vc): [ball - paddle (2) / ``rel_scale`` (default 1:
+        pixels), velocity (2) / 2, ball (2) / 84, paddle (2) / 84],
+        float32[8] (the paper's Base inputs).
 
     Dynamics, rewards, flags and ``info`` are the base env's; the auto-reset
     is done once, by :meth:`Environment.step` of this wrapper.
@@ -128,8 +129,9 @@ class ObsWrapper(Environment):
     state_cls = WrapState
 
     def __init__(self, base: Environment, kind: str, stack: int = 1,
-                 scale: Sequence[float] | None = None):
+                 scale: Sequence[float] | None = None, rel_scale: float = 1.0):
         super().__init__(obs_kind="state")
+        self.rel_scale = float(rel_scale)
         if not isinstance(base, Environment):
             raise TypeError(f"base must be an envs.core.Environment, got {type(base).__name__}")
         if kind not in WRAP_KINDS:
@@ -201,7 +203,7 @@ class ObsWrapper(Environment):
             # The offset is scaled 8x more than the positions: tracking the
             # ball hinges on a few pixels of it (with /84 CMA-ES found no
             # tracking policy in 8 generations, with /10 in about 5).
-            return jnp.concatenate([(ball - paddle) / 10.0, vel / 2.0, ball / 84.0, paddle / 84.0])
+            return jnp.concatenate([(ball - paddle) / self.rel_scale, vel / 2.0, ball / 84.0, paddle / 84.0])
         if self.scale is not None:
             x = x * jnp.asarray(self.scale, jnp.float32)
         return x
@@ -267,9 +269,14 @@ class BaselineConfig:
     ppo: PPOConfig = field(default_factory=lambda: PPOConfig(
         num_envs=8, num_steps=128, total_timesteps=1024, update_epochs=4, num_minibatches=4,
         lr=2.5e-4, ent_coef=0.01))
+    # Base: a linear policy searched on one 200-step game per candidate, each
+    # on its own start state (the HyPE ball option's learner, on the paper's
+    # Base features). Seeds 0-4 at 50k frames (2026-12-16): 100-350 blocks
+    # per game, median 254; the earlier MLP-64 on 2 x 2000-step games: 133
+    # after 93k frames (RESULTS.md).
     es: ESConfig = field(default_factory=lambda: ESConfig(
-        population_size=10, num_generations=1, episodes_per_candidate=2, episode_length=2000,
-        hidden=64, sigma0=1.0))
+        population_size=10, num_generations=1, episodes_per_candidate=1, episode_length=200,
+        hidden=0, sigma0=1.0, common_random_numbers=False))
     cnn_channels: tuple[int, int, int] = (16, 32, 32)
     stack: int = 2
 
@@ -286,8 +293,8 @@ def quick_config(budget: int | None = None) -> BaselineConfig:
         budget=budget or 4096, test_games=8, test_steps=1000,
         ppo=PPOConfig(num_envs=4, num_steps=64, total_timesteps=256, update_epochs=2,
                       num_minibatches=2),
-        es=ESConfig(population_size=10, num_generations=1, episodes_per_candidate=2,
-                    episode_length=500, hidden=64, sigma0=1.0),
+        es=ESConfig(population_size=10, num_generations=1, episodes_per_candidate=1,
+                    episode_length=200, hidden=0, sigma0=1.0, common_random_numbers=False),
         cnn_channels=(8, 16, 16),
     )
 

@@ -83,17 +83,15 @@ def test_random_score_matches_direct_measurement():
 
 
 def test_base_cmaes_beats_random_on_breakout():
-    es = ESConfig(population_size=10, num_generations=1, episodes_per_candidate=2,
-                  episode_length=500, sigma0=1.0)
-    cfg = bl.BaselineConfig(budget=110_000, test_games=16, test_steps=1000, es=es)
+    cfg = bl.BaselineConfig(budget=20_000, test_games=16, test_steps=1000)  # the default learner
     base = bl.run_cmaes("breakout", jax.random.PRNGKey(0), cfg)
     rnd = bl.run_random("breakout", jax.random.PRNGKey(0), cfg)
     # Frames are experience (steps up to each game's end); generations run
-    # until the budget is spent, the last one at most 11 x 2 x 500 past it.
-    assert 110_000 <= base["frames"] <= 110_000 + 11 * 2 * 500
+    # until the budget is spent, the last one at most 11 x 1 x 200 past it.
+    assert 20_000 <= base["frames"] <= 20_000 + 11 * 200
     assert base["generations"] >= 10 and len(base["curve"]) == base["generations"]
     assert base["frames"] == base["curve"][-1][0]
-    # Measured (seeds 0-2): Base 12-17 blocks per 1000-step game, random ~1.
+    # Random play ~1 block per 1000-step game; a tracker 12-25.
     assert base["score"] > rnd["score"] + 3.0, (base["score"], rnd["score"])
 
 
