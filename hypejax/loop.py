@@ -1079,7 +1079,8 @@ class _Loop:
         self.emit("evaluation", source=src_name, target=cand["name"], level=level, frames=frames,
                   learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
                   diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(),
-                  confirmed=confirmed, wall_s=round(time.perf_counter() - t0, 2))
+                  confirmed=confirmed, policy_classes=[dict(r) for r in out.ladder],
+                  wall_s=round(time.perf_counter() - t0, 2))
         self.say(f"evaluation {src_name} -> {cand['name']}: diff {np.asarray(causal.diff).round(3).tolist()} "
                  f"-> {'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")
         score_frames = 0
