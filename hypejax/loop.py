@@ -119,6 +119,12 @@ class HyPEConfig:
             into rest ends an effect (the pusher's block stops when the
             gripper stops pushing), and "stays where it is" is what the
             target does without the source. 0 = keep all.
+        jump_speed_factor: proposal: a target step longer than this many
+            times the target's median speed in D (over steps of 0.5 px or
+            more) counts as a jump of its track, like one beyond the
+            discovery loss's ``jump_max`` (0 = off). Pixels only matter: a
+            learned extractor that loses its object for a frame makes a
+            displacement no physical motion of it has.
         proposal: DP-GMM proposal config (Eq. 5), or a tuple with one per
             hierarchy level (the last one serves all deeper levels).
         reward_proposal: reward-object proposal (Sec. IV.A).
@@ -181,6 +187,7 @@ class HyPEConfig:
     eps_prox: float = 10.0
     proposal: prop.ProposalConfig = prop.ProposalConfig()
     null_tol: float = 0.0
+    jump_speed_factor: float = 0.0
     reward_proposal: prop.RewardProposalConfig = prop.RewardProposalConfig()
     reward_evaluation: Any = None
     evaluation: tuple = (None,)
@@ -219,6 +226,8 @@ class HyPEConfig:
             raise ValueError("HyPEConfig.proposal must be a ProposalConfig or a non-empty tuple of them (one per level)")
         if len(self.eps_f1_state) != 2:
             raise ValueError(f"HyPEConfig.eps_f1_state must be (primitive, object), got {self.eps_f1_state!r}")
+        if not (self.jump_speed_factor >= 0):
+            raise ValueError(f"HyPEConfig.jump_speed_factor must be >= 0, got {self.jump_speed_factor!r}")
         if not (self.null_tol >= 0):
             raise ValueError(f"HyPEConfig.null_tol must be >= 0 (px), got {self.null_tol!r}")
         if self.reward_evaluation is not None:
@@ -311,6 +320,9 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
             # paddle (2 rows) hides the very bounces the ball's discovery and
             # proposal must see.
             mask_size=(3, 9),
+            # The ball moves <= 2.3 px a step; an extractor that loses it for a
+            # frame "moves" it 5-20 px (seed 8 proposed a (0.7, 9.5) px "effect").
+            jump_speed_factor=3.0,
             # Ball bounces are rare: the quick run's few thousand frames give
             # ~25 of them, so its n_DPGMM is below the original's 15-20.
             # Level 2: one ball option, as the paper's. Of the DP-GMM's
@@ -1007,6 +1019,12 @@ class _Loop:
         # ball, a vision failure): Sec. III.B's "spurious changepoints".
         step = np.linalg.norm(np.diff(tar, axis=0, append=tar[-1:]), axis=-1)
         jump_max = (cfg.discovery_primitive if src_p.abstract else cfg.discovery_object).jump_max
+        if cfg.jump_speed_factor > 0:
+            # A step far beyond the target's own typical speed is a lost or
+            # re-found track (an extractor glitch), not a motion.
+            moving = step[valid & (step >= 0.5) & (step <= jump_max)]
+            if moving.size:
+                jump_max = min(jump_max, cfg.jump_speed_factor * float(np.median(moving)))
         # A changepoint is a change between two motions: the step before it
         # must be a motion too (a target the extractor lost and found again
         # "changes" its motion without any interaction).
