@@ -330,6 +330,8 @@ def test_reward_lower_bound():
         tiny_pusher(stop_rule="games")
     with pytest.raises(ValueError, match="stop_z"):
         tiny_pusher(stop_z=-1.0)
+    with pytest.raises(ValueError, match="jump_speed_factor"):
+        tiny_pusher(jump_speed_factor=-1.0)
 
 
 def test_evaluation_stop_rule_reads_the_causal_rollouts_and_charges_no_frames(tmp_path):
