@@ -331,3 +331,27 @@ def test_occam_ladder_stops_at_the_simplest_class_that_passes(pusher):
     # On a tie (no class passed) the simplest is returned.
     assert failed.trained.policy.policy.hidden == 0
     assert failed.summary()["ladder"][1]["hidden"] == 4
+
+
+def test_margin_fitness_weights_each_reward_by_its_distance_inside_eps_prox(pusher):
+    env, params = pusher
+    # Every step rewarded (B_k always true, no C factor, E within 100 px), so
+    # the margin fitness is the margin itself: 1 - ||block - gripper|| / 100.
+    hyps = make_hypotheses([[0.0, 0.0]], 100.0)
+    ocfg = H.OptionEnvConfig(switch_every=1000, eps_prox=100.0, use_changepoint=False)
+    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=H.state_slice(0),
+                           target=H.state_slice(2), hypotheses=hyps)
+    oenv = H.OptionEnv(env, op, ocfg)
+    plain = ev._FixedOption(oenv, features_only=True)
+    margin = ev._FixedOption(oenv, features_only=True, margin=True)
+    fp = ev._FixedParams(op, jnp.int32(0))
+    key = jax.random.key(0)
+    _, s_p = plain.reset(key, fp)
+    _, s_m = margin.reset(key, fp)
+    for t in range(5):
+        k = jax.random.fold_in(key, t)
+        d = float(jnp.linalg.norm(s_m.base_obs[2:4] - s_m.base_obs[0:2]))
+        _, s_p, r_p, *_ = plain.step(k, s_p, jnp.int32(t % 5), fp)
+        _, s_m, r_m, *_ = margin.step(k, s_m, jnp.int32(t % 5), fp)
+        assert float(r_p) == 1.0
+        np.testing.assert_allclose(float(r_m), max(0.0, 1.0 - d / 100.0), rtol=1e-5)
