@@ -145,10 +145,10 @@ def controlled_inputs(hierarchy: Hierarchy, tol: float = 0.5) -> tuple[str, ...]
     means = np.abs(np.asarray(hierarchy.levels[-1].hypotheses.means, np.float64))
     if means.ndim != 2 or means.shape[1] != 2:
         return ("relative",)
-    axes = [c for c, name in enumerate(("row", "col")) if means[:, c].max(initial=0.0) > tol]
-    if len(axes) in (0, 2):
+    axes = [name for c, name in enumerate(("row", "col")) if means[:, c].max(initial=0.0) > tol]
+    if len(axes) != 1:
         return ("relative",)
-    return (f"relative.{('row', 'col')[axes[0]]}",)
+    return (f"relative.{axes[0]}",)
 
 
 # ------------------------------------------------------------------ config
