@@ -117,7 +117,8 @@ class PolicyClass:
       inputs: the policy's inputs (as ``EvaluationConfig.es_inputs``:
         ``"controlled"``, a tuple of feature names, or None for all).
       hidden: tanh hidden units; 0 is a linear policy (logits = W x + b).
-      max_frames: CMA-ES budget of experienced env steps for this class.
+      max_frames: CMA-ES budget of experienced env steps for this class
+        (0: none, ``es.num_generations`` decides).
     """
 
     inputs: Any = "controlled"
@@ -128,8 +129,8 @@ class PolicyClass:
         _check_inputs_spec(self.inputs, "PolicyClass.inputs")
         for f in ("hidden", "max_frames"):
             v = getattr(self, f)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (0 if f == "hidden" else 1):
-                raise ValueError(f"PolicyClass.{f} must be an int >= {0 if f == 'hidden' else 1}, got {v!r}")
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"PolicyClass.{f} must be an int >= 0, got {v!r}")
 
 
 def controlled_inputs(hierarchy: Hierarchy, tol: float = 0.5) -> tuple[str, ...]:

@@ -291,7 +291,7 @@ def test_policy_class_validated():
     with pytest.raises(ValueError, match="hidden"):
         ev.PolicyClass(hidden=-1)
     with pytest.raises(ValueError, match="max_frames"):
-        ev.PolicyClass(max_frames=0)
+        ev.PolicyClass(max_frames=-1)
     with pytest.raises(TypeError, match="es_ladder"):
         ev.EvaluationConfig(es_ladder=({"hidden": 0},))
     with pytest.raises(ValueError, match="es_fitness"):
