@@ -14,7 +14,7 @@ Part (b): throughput of the vision fitness, population 32 on 1000 Breakout
 random-play frames: candidate-frames per second and seconds per CMA-ES
 generation (ask + fitness + tell) of
 
-* ours: discover()'s compiled generation (``hypejax.discovery._search_program``)
+* ours: discover()'s compiled generation (``hypejax.discovery.search_program``)
   scoring every candidate on all frames (one window of all frames), and with
   discover's default windows (its own rows: the algorithmic lever), for the
   original CNN (``ExtractorConfig()``: conv 1->3 3x3, ReLU, conv 3->1 5x5,
@@ -226,8 +226,8 @@ class _Ours:
         from hypejax import extractors as ex
 
         self.cfg = cfg
-        self.es, self.es_params, self.step = dc._search_program(dc._program_key(cfg), True)
-        self.x, self.e_all, self.src = dc._prepare(frames, actions, cfg.extractor, True)
+        self.es, self.es_params, self.step = dc.search_program(dc.program_key(cfg), True)
+        self.x, self.e_all, self.src = dc.prepare_search(frames, actions, cfg.extractor, True)
         flat0 = ex.flatten_params(ex.init_extractor(jax.random.PRNGKey(0), cfg.extractor))
         self.state = _strong(self.es.init(jax.random.PRNGKey(1), flat0, self.es_params))
         self.no_pop = jnp.zeros((cfg.population, flat0.size), jnp.float32)
@@ -421,7 +421,7 @@ def part_b(quick: bool = False) -> None:
     orig = ex.ExtractorConfig()  # the original: conv 1->3 3x3, ReLU, conv 3->1 5x5, argmax
     default = base.extractor
     all_starts = lambda: np.zeros((1,), np.int32)  # noqa: E731
-    pool = dc._window_starts_pool(np.asarray(d.done), T, base.window)
+    pool = dc.window_starts_pool(np.asarray(d.done), T, base.window)
     rng = np.random.default_rng(0)
 
     def windows():

@@ -4,9 +4,9 @@
     python -m benchmarks.hierarchy --env pusher --seeds 0
     python -m benchmarks.hierarchy --seeds 0,1 --games 4    # quick
 
-Runs :func:`hypejax.evaluation.learn_breakout_hierarchy` (paddle options by
+Runs :func:`experiments.perfect_perception.learn_breakout_hierarchy` (paddle options by
 PPO, then the ball option by CMA-ES over them) or
-:func:`hypejax.evaluation.learn_pusher_hierarchy` (gripper, block and reward
+:func:`experiments.perfect_perception.learn_pusher_hierarchy` (gripper, block and reward
 options by PPO) once per seed with the library's defaults and prints a
 Markdown table: per stage the environment frames it used (proposal data +
 learning + the causal test), whether its options passed Eq. (8), and the
@@ -22,13 +22,14 @@ pipelines are defined on (the env's state vector), as in the paper's tables.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import time
 
 import jax
 import numpy as np
 
-from hypejax import evaluation as ev
+from experiments import perfect_perception as pp
 
 PAPER = {
     "breakout": "paddle ~2.5k, HyPE 55.5k frames in all (from pixels); Base CMA-ES 52k; 244 blocks/game",
@@ -50,17 +51,14 @@ def run(env: str, seeds: list[int], games: int) -> list[dict]:
     for seed in seeds:
         t0 = time.perf_counter()
         if env == "breakout":
-            cfg = ev._breakout_defaults()
-            import dataclasses
-
-            cfg = dataclasses.replace(cfg, games=games)
-            h, rep = ev.learn_breakout_hierarchy(jax.random.PRNGKey(seed), cfg, verbose=False)
+            cfg = dataclasses.replace(pp.breakout_config(), games=games)
+            h, rep = pp.learn_breakout_hierarchy(jax.random.PRNGKey(seed), cfg, verbose=False)
             stages = ("paddle", "ball")
             x = rep.get("extrinsic", {})
             score = max(x.get("blocks_per_game_options", [float("nan")]))
             base = x.get("blocks_per_game_random", float("nan"))
         else:
-            h, rep = ev.learn_pusher_hierarchy(jax.random.PRNGKey(seed), verbose=False)
+            h, rep = pp.learn_pusher_hierarchy(jax.random.PRNGKey(seed), verbose=False)
             stages = ("gripper", "block", "reward")
             x = rep.get("success", {})
             score = x.get("success_rate_option", float("nan"))

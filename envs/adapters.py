@@ -128,7 +128,7 @@ class GymnaxEnv(gx_env.Environment):
                 f"GymnaxEnv got a state of type {type(state).__name__}; expected GymnaxState"
             )
         env_state = self._env._check_state(state.env_state)
-        action = core._check_action(action, self.name)
+        action = core.check_action(action, self.name)
         env_state, reward, terminated, truncated, info = self._env.step_env(
             key, env_state, action, params
         )

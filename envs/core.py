@@ -86,7 +86,7 @@ class EnvError(TypeError):
     """Raised at trace time for input an environment cannot accept."""
 
 
-def _check_action(action: Any, env_name: str) -> jax.Array:
+def check_action(action: Any, env_name: str) -> jax.Array:
     # Checked on the abstract value, so it works on tracers too.
     shape = jnp.shape(action)
     if shape != ():
@@ -176,7 +176,7 @@ class Environment(Generic[S, P]):
         """
         params = self._check_params(params)
         state = self._check_state(state)
-        _check_action(action, self.name)
+        check_action(action, self.name)
         return self._step(key, state, action, params)
 
     @partial(jax.jit, static_argnums=(0,))

@@ -308,7 +308,7 @@ def _base_env(env: str, pixels: bool, cap: int):
     return envs.make("Pusher-pixels" if pixels else "Pusher")
 
 
-def _state_env(env: str, cap: int, features: bool = False):
+def state_env(env: str, cap: int, features: bool = False):
     base, params = _base_env(env, False, cap)
     if env == "breakout":
         if features:
@@ -373,7 +373,7 @@ def _result(method: str, env: str, seed: int, frames: int, score: float,
 def run_random(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
     """Uniformly random play: ``config.test_games`` games; curve = running mean."""
     t0 = time.perf_counter()
-    e, p = _state_env(env, config.test_steps)
+    e, p = state_env(env, config.test_steps)
     scores, lengths = (np.asarray(x) for x in evaluate_policy(
         e, p, None, key, config.test_games, config.test_steps))
     frames = np.cumsum(lengths)
@@ -403,7 +403,7 @@ def run_ppo(env: str, key: jax.Array, config: BaselineConfig, pixels: bool, seed
         scale = 1.0 / 255.0 if env == "breakout" else 1.0
         net = NatureCNN(base.num_actions, channels=config.cnn_channels, scale=scale)
     else:
-        e, p = _state_env(env, config.test_steps)
+        e, p = state_env(env, config.test_steps)
         net = MLPPolicy(e.num_actions)
     cfg = config.ppo
     total = max(config.budget, cfg.batch_size)
@@ -429,7 +429,7 @@ MAX_ES_GENERATIONS = 2000
 def run_cmaes(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
     """The paper's "Base": CMA-ES over an MLP on true paddle/ball features."""
     t0 = time.perf_counter()
-    e, p = _state_env(env, config.test_steps, features=True)
+    e, p = state_env(env, config.test_steps, features=True)
     es = config.es
     # The budget is experience (steps up to each game's end): generations run
     # until it is spent (ESConfig.max_frames). A generation plays at least one

@@ -28,21 +28,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
-from functools import partial
 from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
 from envs import viz
 from hypejax import data as hdata
-from hypejax import hierarchy as hi
-from hypejax import loop
+from hypejax import loop, perception, presets, rollouts
 
 ENV = "breakout"
 SCORE_METRIC = "blocks per 5-ball game"
@@ -59,40 +55,6 @@ def parser(description: str, default_out: str) -> argparse.ArgumentParser:
     ap.add_argument("--test-games", type=int, default=None, help="games/episodes of the final test")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     return ap
-
-
-# ------------------------------------------------------------ rollouts
-def policy_rollout(env, env_params, key, h: hi.Hierarchy, option: int, num_steps: int,
-                   greedy: bool = False) -> dict[str, np.ndarray]:
-    """Rendered frames, observations and rewards of holding top option
-    ``option`` of ``h`` (a random primitive each step when ``h`` is empty)
-    for ``num_steps`` steps (``greedy``: every level acts by argmax)."""
-    frames, obs, r = _rollout_jit(env, env_params, key, h, jnp.int32(option), int(num_steps), bool(greedy))
-    return {"frames": np.asarray(frames), "obs": np.asarray(obs), "reward": np.asarray(r)}
-
-
-@partial(jax.jit, static_argnames=("env", "num_steps", "greedy"))
-def _rollout_jit(env, env_params, key, h, option, num_steps, greedy=False):
-    key, k0 = jax.random.split(key)
-    obs, state = env.reset(k0, env_params)
-    hs = hi.init_hstate(h, obs)
-
-    def body(c, k):
-        obs, state, hs = c
-        k_act, k_step = jax.random.split(k)
-        if h.depth:
-            a, hs = hi.act(k_act, h, hs, obs, option, greedy)
-        else:
-            a = jax.random.randint(k_act, (), 0, env.num_actions, dtype=jnp.int32)
-        frame = env.render(state, env_params)
-        obs2, state2, r, term, trunc, _ = env.step(k_step, state, a, env_params)
-        if h.depth:
-            fresh = hi.init_hstate(h, obs2)
-            hs = jax.tree.map(lambda x, y: jnp.where(term | trunc, x, y), fresh, hs)
-        return (obs2, state2, hs), (frame, obs, r)
-
-    _, out = jax.lax.scan(body, (obs, state, hs), jax.random.split(key, num_steps))
-    return out
 
 
 def best_option(result: loop.HyPEResult) -> int:
@@ -120,7 +82,7 @@ def grade_extractors(env_name: str, env_overrides: tuple, result: loop.HyPEResul
         p = o["perception"]
         if p.kind == "state":
             continue
-        pred = loop.object_positions(p, np.asarray(ds.frames))
+        pred = perception.positions(p, np.asarray(ds.frames))
         best = None
         for name, tp in ds.true_pos.items():
             err = np.linalg.norm(pred - np.asarray(tp), axis=-1)
@@ -160,14 +122,14 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str) -> 
 
 def write_objects_picture(roll: dict, result: loop.HyPEResult, path: Path, num: int = 8) -> None:
     """Discovered objects (learned extractors, or state slices) marked on
-    ``num`` frames of a rollout (``policy_rollout``'s dict)."""
+    ``num`` frames of a rollout (:func:`hypejax.rollouts.play`'s dict)."""
     every = max(1, len(roll["frames"]) // num)
     frames = roll["frames"][::every][:num]
     obs = roll["obs"][::every][:num]
     pts = []
     for o in result.objects:
         p = o["perception"]
-        pts.append(loop.object_positions(p, obs) if p.kind != "state" else obs[:, p.start:p.start + 2])
+        pts.append(perception.positions(p, obs))
     pts = np.stack(pts, axis=1) if pts else np.full((len(frames), 1, 2), np.nan)
     marked = viz.overlay_points(frames, pts, radius=2)
     viz.frames_to_strip(marked, path, cols=min(num, 4), scale=3)
@@ -241,11 +203,11 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     h = result.hierarchy
     opt = best_option(result)
     if h.depth:
-        sub = loop.score_options(env, env_params, k_test, h, test_games, test_steps, greedy=config.score_greedy)
+        sub = rollouts.score_options(env, env_params, k_test, h, test_games, test_steps, greedy=config.score_greedy)
         test_score = float(sub[opt])
     else:
-        test_score = float(loop.score_options(env, env_params, k_test, h, test_games, test_steps, random_policy=True)[0])
-    roll = policy_rollout(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
+        test_score = float(rollouts.score_options(env, env_params, k_test, h, test_games, test_steps, random_policy=True)[0])
+    roll = rollouts.play(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
     viz.frames_to_gif(roll["frames"], out / "policy.gif")
     write_objects_picture(roll, result, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric)
@@ -267,7 +229,7 @@ def dataclasses_replace(obj: Any, **kw: Any) -> Any:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parser(__doc__, "runs/breakout").parse_args(argv)
-    config = loop.HyPEConfig.quick("breakout") if args.quick else loop.HyPEConfig.full("breakout")
+    config = presets.quick("breakout") if args.quick else presets.full("breakout")
     games = args.test_games or (4 if args.quick else 20)
     steps = 1000 if args.quick else 20_000
     # A game ends after 5 balls or the preset's truncation limit.

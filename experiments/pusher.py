@@ -18,7 +18,7 @@ within the 300-step horizon) of the best top option, in [0, 1].
 from __future__ import annotations
 
 from experiments.breakout import parser, run_experiment
-from hypejax import loop
+from hypejax import presets
 
 ENV = "pusher"
 SCORE_METRIC = "success rate"
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap = parser(__doc__, "runs/pusher")
     ap.add_argument("--perception", choices=("state", "pixels"), default="state")
     args = ap.parse_args(argv)
-    make = loop.HyPEConfig.quick if args.quick else loop.HyPEConfig.full
+    make = presets.quick if args.quick else presets.full
     config = make("pusher", args.perception)
     games = args.test_games or (8 if args.quick else 100)
     method = "HyPE" if args.perception == "state" else "HyPE-pixels"

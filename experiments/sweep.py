@@ -37,7 +37,7 @@ import numpy as np
 import envs
 from hypejax import sweep as sw
 from hypejax.hierarchy import OptionEnv, OptionEnvConfig, OptionEnvParams, hierarchy
-from hypejax.hierarchy import primitive_actions, state_slice
+from hypejax.perception import primitive_actions, state_slice
 from hypejax.networks import MLPPolicy, OptionSetPolicy
 from hypejax.ppo import PPOConfig, check_finite, make_train
 from hypejax.proposal import make_hypotheses
@@ -61,9 +61,9 @@ def build_stage(stage: str) -> tuple[Any, Any, Any]:
         net = OptionSetPolicy(num_options=env.num_options, policy=MLPPolicy(env.num_actions))
         return env, env.default_params, net
     if stage in ("ppo-pusher", "ppo-breakout-state"):
-        from experiments.baselines import _state_env
+        from experiments.baselines import state_env
 
-        env, params = _state_env("pusher" if stage == "ppo-pusher" else "breakout", 5000)
+        env, params = state_env("pusher" if stage == "ppo-pusher" else "breakout", 5000)
         return env, params, MLPPolicy(env.num_actions)
     if stage == "ppo-cartpole":
         import gymnax

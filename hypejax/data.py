@@ -14,65 +14,33 @@ Conventions (shared with :mod:`hypejax.changepoints` and the envs):
 * ``true_pos`` holds ground-truth object positions for **tests and evaluation
   only**. Nothing in the HyPE pipeline may read it.
 
-Everything runs as one jitted ``lax.scan`` through the env API.
+Recording is :func:`hypejax.rollouts.scan`, the one recorder of the project
+(one jitted ``lax.scan`` through the env API); this module is its
+random-play and scripted-policy front end with ground truth attached.
 """
 
 from __future__ import annotations
 
-from functools import partial
+import dataclasses
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
+
+from hypejax import hierarchy as hi
+from hypejax import rollouts
+from hypejax.rollouts import Dataset
 
 __all__ = [
-    "Dataset",
     "collect_random",
     "collect_with_policy",
     "sweep_policy",
-    "concatenate",
     "default_hold_mean",
-    "HOLD_DISTS",
 ]
-
-HOLD_DISTS = ("geometric", "uniform")
 
 # The original's hold lengths per domain (domains.md, "Random data").
 _HOLD_MEANS = {"Breakout": 9.0, "Pusher": 3.0}
-
-
-@struct.dataclass
-class Dataset:
-    """A recorded run, leading axis T (frames).
-
-    Attributes:
-        frames: [T, 84, 84] uint8 (Breakout) or float32 (Pusher) frames;
-            ``frames[t]`` is seen before ``actions[t]``.
-        actions: int32[T], the primitive action taken after frame t.
-        done: bool[T], the episode ended with action t (frame t+1 is a reset).
-        life_lost: bool[T], a life was lost with action t (False where the env
-            has no lives).
-        reward: float32[T], reward of action t.
-        true_pos: dict name -> float32[T, 2] ground-truth (row, col) centres
-            from ``env.true_positions``. EVALUATION AND TESTS ONLY: the HyPE
-            pipeline never reads it.
-    """
-
-    frames: jax.Array
-    actions: jax.Array
-    done: jax.Array
-    life_lost: jax.Array
-    reward: jax.Array
-    true_pos: dict
-
-    def __len__(self) -> int:
-        return int(self.frames.shape[0])
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.frames.shape[0])
 
 
 def default_hold_mean(env: Any) -> float:
@@ -88,58 +56,6 @@ def _check_common(env: Any, num_frames: Any) -> None:
         raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
 
 
-def _sample_hold(key: jax.Array, hold_mean: float, hold_dist: str) -> jax.Array:
-    if hold_dist == "geometric":
-        # Geometric on {1, 2, ...} with success probability 1/mean: mean = hold_mean.
-        p = 1.0 / hold_mean
-        u = jax.random.uniform(key, minval=1e-7, maxval=1.0)
-        return jnp.maximum(1, jnp.ceil(jnp.log(u) / jnp.log1p(-p))).astype(jnp.int32) if p < 1 else jnp.int32(1)
-    # Uniform on {1, ..., 2m - 1} (mean m); m is rounded to an int.
-    m = int(round(hold_mean))
-    return jax.random.randint(key, (), 1, 2 * m, dtype=jnp.int32)
-
-
-def _record(env, params, key, num_frames, act_fn, carry0):
-    """One lax.scan: act_fn(key, frame, carry) -> (action, carry)."""
-    key, k_reset = jax.random.split(key)
-    _, state = env.reset(k_reset, params)
-
-    def body(c, k):
-        state, pc = c
-        k_act, k_step = jax.random.split(k)
-        frame = env.render(state, params)
-        pos = env.true_positions(state)
-        action, pc = act_fn(k_act, frame, pc)
-        action = jnp.asarray(action, jnp.int32)
-        _, state2, reward, term, trunc, info = env.step(k_step, state, action, params)
-        lost = jnp.asarray(info.get("life_lost", False), bool)
-        out = dict(frames=frame, actions=action, done=term | trunc, life_lost=lost, reward=reward, true_pos=pos)
-        return (state2, pc), out
-
-    _, out = jax.lax.scan(body, (state, carry0), jax.random.split(key, num_frames))
-    return Dataset(**out)
-
-
-@partial(jax.jit, static_argnames=("env", "num_frames", "hold_mean", "hold_dist"))
-def _collect_random(env, params, key, num_frames, hold_mean, hold_dist):
-    n = env.num_actions
-
-    def act(k, frame, c):
-        action, left = c
-        k_new, k_first, k_len = jax.random.split(k, 3)
-        # A new hold draws a *different* action, so every hold boundary is an
-        # action change and the observed run lengths are the hold lengths.
-        other = jax.random.randint(k_new, (), 1, n, dtype=jnp.int32)
-        first = jax.random.randint(k_first, (), 0, n, dtype=jnp.int32)
-        new_action = jnp.where(action < 0, first, (action + other) % n)
-        start = left <= 0
-        action = jnp.where(start, new_action, action)
-        left = jnp.where(start, _sample_hold(k_len, hold_mean, hold_dist), left) - 1
-        return action, (action, left)
-
-    return _record(env, params, key, num_frames, act, (jnp.int32(-1), jnp.int32(0)))
-
-
 def collect_random(
     env: Any,
     params: Any,
@@ -148,13 +64,15 @@ def collect_random(
     hold_mean: float | None = None,
     hold_dist: str = "geometric",
 ) -> Dataset:
-    """Random play: a random action held for a random number of steps.
+    """Random play: a random action held for a random number of steps, with
+    ground truth (``true_pos``) recorded for tests and evaluation.
 
     Each hold has length L ~ Geometric(1 / hold_mean) on {1, 2, ...}
     (``hold_dist="geometric"``, mean ``hold_mean``) or L ~ Uniform{1, ...,
     2 hold_mean - 1} (``"uniform"``); when a hold ends the next action is drawn
     uniformly among the *other* actions, so actions change exactly at hold
     boundaries (for Breakout's two no-ops 0 and 1 the paddle may not notice).
+    :func:`hypejax.rollouts.record` on the empty hierarchy.
 
     Args:
         env, params: an ``envs.make`` pair (params None = defaults).
@@ -165,19 +83,31 @@ def collect_random(
         hold_dist: ``"geometric"`` or ``"uniform"``.
 
     Returns:
-        A :class:`Dataset` of length T. Deterministic given ``key``.
+        A :class:`hypejax.rollouts.Dataset` of length T (``frames`` are its
+        ``obs``). Deterministic given ``key``.
     """
     _check_common(env, num_frames)
-    if hold_mean is None:
-        hold_mean = default_hold_mean(env)
-    hold_mean = float(hold_mean)
-    if not np.isfinite(hold_mean) or hold_mean < 1:
-        raise ValueError(f"hold_mean must be a finite number >= 1 (steps), got {hold_mean!r}")
-    if hold_dist not in HOLD_DISTS:
-        raise ValueError(f"hold_dist must be one of {HOLD_DISTS}, got {hold_dist!r}")
-    if params is None:
-        params = env.default_params
-    return _collect_random(env, params, key, int(num_frames), hold_mean, hold_dist)
+    hold_mean = default_hold_mean(env) if hold_mean is None else float(hold_mean)
+    params = env.default_params if params is None else params
+    return rollouts.record(env, params, key, int(num_frames), hi.hierarchy(env.num_actions), hold_mean, hold_dist,
+                           truth=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Scripted:
+    """A ``policy(key, frame, carry) -> (action, carry)`` as a recorder policy."""
+
+    fn: Callable
+
+    def init(self, carry0: Any, obs: jax.Array) -> Any:
+        return carry0
+
+    def act(self, carry0: Any, keys: tuple, obs: jax.Array, c: Any) -> tuple:
+        a, c = self.fn(keys[0], obs, c)
+        return a, a, c
+
+    def reset(self, carry0: Any, obs: jax.Array, c: Any) -> Any:
+        return c
 
 
 def collect_with_policy(
@@ -188,24 +118,22 @@ def collect_with_policy(
     policy: Callable[[jax.Array, jax.Array, Any], tuple[jax.Array, Any]],
     init_carry: Any = (),
 ) -> Dataset:
-    """Play recorded while a policy acts (e.g. learned options, a scripted sweep).
+    """Play recorded while a policy acts (e.g. a scripted sweep), with ground truth.
 
     Args:
         policy: ``policy(key, frame, carry) -> (action int32 scalar, carry)``;
-            it sees only the frame (and its own carry), never the env state.
-            Must be jittable; it is traced once.
+            it sees only the observation (and its own carry), never the env
+            state. Must be jittable and hashable (a function); traced once.
         init_carry: the policy's initial carry (a pytree).
 
     Returns:
-        A :class:`Dataset` of length ``num_frames``.
+        A :class:`hypejax.rollouts.Dataset` of length ``num_frames``.
     """
     _check_common(env, num_frames)
     if not callable(policy):
         raise TypeError(f"policy must be callable, got {type(policy).__name__}")
-    if params is None:
-        params = env.default_params
-    fn = jax.jit(lambda p, k, c: _record(env, p, k, int(num_frames), policy, c))
-    return fn(params, key, init_carry)
+    params = env.default_params if params is None else params
+    return rollouts.scan(env, params, key, int(num_frames), _Scripted(policy), init_carry, truth=True)
 
 
 def sweep_policy(
@@ -223,21 +151,20 @@ def sweep_policy(
     """
     if sweep_steps < 1:
         raise ValueError(f"sweep_steps must be >= 1, got {sweep_steps}")
+    return _Sweep(int(sweep_steps), int(left), int(right), float(p_random), int(num_actions)), jnp.int32(0)
 
-    def policy(key, frame, t):
-        phase = (t // sweep_steps) % 2
-        a = jnp.where(phase == 0, left, right).astype(jnp.int32)
+
+@dataclasses.dataclass(frozen=True)
+class _Sweep:
+    sweep_steps: int
+    left: int
+    right: int
+    p_random: float
+    num_actions: int
+
+    def __call__(self, key: jax.Array, frame: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array]:
+        phase = (t // self.sweep_steps) % 2
+        a = jnp.where(phase == 0, self.left, self.right).astype(jnp.int32)
         k1, k2 = jax.random.split(key)
-        rnd = jax.random.randint(k2, (), 0, num_actions, dtype=jnp.int32)
-        a = jnp.where(jax.random.uniform(k1) < p_random, rnd, a)
-        return a, t + 1
-
-    return policy, jnp.int32(0)
-
-
-def concatenate(datasets: list[Dataset]) -> Dataset:
-    """Datasets one after the other (the seam is marked ``done`` so no window spans it)."""
-    if not datasets:
-        raise ValueError("concatenate needs at least one Dataset")
-    marked = [d.replace(done=d.done.at[-1].set(True)) for d in datasets[:-1]] + [datasets[-1]]
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *marked)
+        rnd = jax.random.randint(k2, (), 0, self.num_actions, dtype=jnp.int32)
+        return jnp.where(jax.random.uniform(k1) < self.p_random, rnd, a), t + 1

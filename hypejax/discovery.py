@@ -71,11 +71,13 @@ from jax.flatten_util import ravel_pytree
 from hypejax import changepoints as cp
 from hypejax import extractors as ex
 from hypejax import interactions as ia
+from hypejax import perception as pe
 
 __all__ = [
     "DiscoveryConfig",
     "DiscoveryResult",
     "PADDLE_SEARCH",
+    "discover_masked",
     "BALL_SEARCH",
     "vision_loss",
     "source_eligibility",
@@ -352,7 +354,7 @@ def _check_source(source: Any, T: int) -> jax.Array:
 
 
 # ------------------------------------------------------------------ search
-def _window_starts_pool(done: np.ndarray, T: int, L: int) -> np.ndarray:
+def window_starts_pool(done: np.ndarray, T: int, L: int) -> np.ndarray:
     """Start indices s with frames s..s+L-1 inside one episode."""
     if T < L:
         return np.zeros((0,), np.int64)
@@ -404,7 +406,7 @@ def _make_population_eval(config: DiscoveryConfig, unflatten, abstract: bool):
     return population_eval
 
 
-def _program_key(config: DiscoveryConfig) -> DiscoveryConfig:
+def program_key(config: DiscoveryConfig) -> DiscoveryConfig:
     """The config with the fields that only steer the Python search loop reset,
     so that configs differing only in them share one compiled program."""
     return dataclasses.replace(
@@ -414,7 +416,7 @@ def _program_key(config: DiscoveryConfig) -> DiscoveryConfig:
 
 
 @functools.lru_cache(maxsize=16)
-def _search_program(config: DiscoveryConfig, abstract: bool):
+def search_program(config: DiscoveryConfig, abstract: bool):
     """(es, es_params, step) for a config, cached so that repeated discoveries
     with the same config and data shapes reuse one compiled program.
 
@@ -460,7 +462,7 @@ def _make_full_loss(config: DiscoveryConfig, abstract: bool):
 
 
 @partial(jax.jit, static_argnums=(2, 3))
-def _prepare(frames, source, ecfg, abstract):
+def prepare_search(frames, source, ecfg, abstract):
     """Preprocessed frames, eligible times of an abstract source, source trajectory."""
     T = frames.shape[0]
     x = ex.preprocess(frames, ecfg)
@@ -527,7 +529,7 @@ def discover(
         raise TypeError(f"config must be a DiscoveryConfig, got {type(config).__name__}")
     if key is None:
         raise ValueError("discover needs an explicit PRNG key")
-    frames = ex._check_frames(frames)
+    frames = ex.check_frames(frames)
     T = frames.shape[0]
     source = _check_source(source, T)
     abstract = _is_abstract(source)
@@ -535,7 +537,7 @@ def discover(
     if done_np.shape != (T,):
         raise ValueError(f"done must have shape [T]=({T},), got {done_np.shape}")
     L = config.window
-    starts_pool = _window_starts_pool(done_np, T, L)
+    starts_pool = window_starts_pool(done_np, T, L)
     if starts_pool.size == 0:
         raise ValueError(
             f"no window of {L} frames fits in one episode of the data (T = {T}); "
@@ -546,7 +548,7 @@ def discover(
         bg = ex.background_frame(frames) if isinstance(background, str) and background == "median" else background
         frames = ex.mask_objects(frames, mask_positions, mask_size, bg)
     ecfg = config.extractor
-    x, e_all, src = _prepare(frames, source, ecfg, abstract)
+    x, e_all, src = prepare_search(frames, source, ecfg, abstract)
     valid = jnp.asarray(_valid_mask(done_np))
 
     # Window sampling weights: activity near an object source, else uniform.
@@ -570,15 +572,15 @@ def discover(
     flat0 = flat0.astype(jnp.float32)
 
     P = config.population
-    es, es_params, step = _search_program(_program_key(config), abstract)
-    full_loss = _make_full_loss(_program_key(config), abstract)
+    es, es_params, step = search_program(program_key(config), abstract)
+    full_loss = _make_full_loss(program_key(config), abstract)
 
     def strong(tree):
         # evosax's init returns weak-typed scalars; the step returns strong
         # ones. Fixing the types up front avoids a second compilation.
         return jax.tree.map(lambda a: jnp.asarray(a).astype(jnp.asarray(a).dtype), tree)
 
-    rng = np.random.default_rng(ex._key_bits(k_np))
+    rng = np.random.default_rng(ex.key_bits(k_np))
     p_np = weights / weights.sum()
     no_pop = jnp.zeros((P, flat0.size), jnp.float32)
 
@@ -686,7 +688,7 @@ def evaluate(
     Frames must already be masked like those given to :func:`discover`.
     Returns ``(loss f32, f1 f32, trajectory f32[T, 2])``.
     """
-    frames = ex._check_frames(frames)
+    frames = ex.check_frames(frames)
     T = frames.shape[0]
     source = _check_source(source, T)
     abstract = _is_abstract(source)
@@ -696,3 +698,29 @@ def evaluate(
     src = jnp.zeros((T, 2), jnp.float32) if abstract else source
     loss, f1 = _make_full_loss(config, abstract)(traj, e_all, src, jnp.asarray(_valid_mask(done_np)))
     return loss, f1, traj
+
+
+def discover_masked(
+    frames: jax.Array,
+    source: jax.Array,
+    config: DiscoveryConfig,
+    key: jax.Array,
+    masked: tuple = (),
+    *,
+    done: jax.Array | None = None,
+    mask_size: tuple[int, int] = (6, 11),
+) -> tuple[DiscoveryResult, pe.Perception]:
+    """:func:`discover` with the learned objects ``masked`` (their
+    :class:`hypejax.perception.Perception` s) painted over (Sec. III.A), and
+    the found object's perception: a :class:`hypejax.perception.MaskedExtractor`
+    that paints them over at run time too, so it sees frames as in discovery.
+    ``frames`` [T, H, W]; ``source`` as in :func:`discover`."""
+    frames = jnp.asarray(frames)
+    bg = ex.background_frame(frames)
+    pos = jnp.stack([jnp.asarray(pe.positions(p, frames)) for p in masked], axis=1) if masked else None
+    res = discover(frames, source, config, key, done=done, mask_positions=pos, mask_size=tuple(mask_size),
+                   background=bg, verbose=False)
+    fn = pe.MaskedExtractor(config=config.extractor, masks=tuple(p.extractor for p in masked),
+                            mask_size=tuple(mask_size))
+    params = {"net": res.params, "masks": {str(i): p.params for i, p in enumerate(masked)}, "background": bg}
+    return res, pe.learned(fn, params)

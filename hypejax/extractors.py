@@ -51,6 +51,8 @@ import numpy as np
 from jax import lax
 from jax.flatten_util import ravel_pytree
 
+from hypejax import checkpoint
+
 __all__ = [
     "ExtractorConfig",
     "ExtractorCNN",
@@ -72,6 +74,7 @@ READOUTS = ("argmax", "centroid", "soft")
 HEADS = ("free", "positive", "separable")
 
 
+@checkpoint.register
 @dataclasses.dataclass(frozen=True)
 class ExtractorConfig:
     """Static configuration of an extractor (hashable: a jit static argument).
@@ -175,6 +178,7 @@ def _param_shapes(config: ExtractorConfig) -> dict[str, tuple[int, ...]]:
     return shapes
 
 
+@checkpoint.register
 class ExtractorCNN(nn.Module):
     """conv k1 (1 -> channels), ReLU, conv k2 (channels -> 1): a heatmap.
 
@@ -234,7 +238,7 @@ def init_extractor(key: jax.Array, config: ExtractorConfig = ExtractorConfig()) 
     """
     _check_config(config)
     shapes = _param_shapes(config)
-    rng = np.random.default_rng(_key_bits(key))
+    rng = np.random.default_rng(key_bits(key))
     p = {
         "b1": jnp.zeros(shapes["b1"], jnp.float32),
         "b2": jnp.zeros(shapes["b2"], jnp.float32),
@@ -246,7 +250,7 @@ def init_extractor(key: jax.Array, config: ExtractorConfig = ExtractorConfig()) 
     return {"params": p}
 
 
-def _key_bits(key: jax.Array) -> np.ndarray:
+def key_bits(key: jax.Array) -> np.ndarray:
     """uint32 bits of a PRNG key (raw uint32[2] or a typed key)."""
     if jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
@@ -278,7 +282,7 @@ def _check_config(config: Any) -> None:
 
 
 # ------------------------------------------------------------ preprocessing
-def _check_frames(frames: Any, name: str = "frames") -> jax.Array:
+def check_frames(frames: Any, name: str = "frames") -> jax.Array:
     frames = jnp.asarray(frames)
     if frames.ndim != 3:
         raise ValueError(f"{name} must have shape [T, H, W] (one channel), got {frames.shape}")
@@ -305,7 +309,7 @@ def preprocess(frames: jax.Array, config: ExtractorConfig = ExtractorConfig()) -
         f32[T, H // pool, W // pool].
     """
     _check_config(config)
-    frames = _check_frames(frames)
+    frames = check_frames(frames)
     T, H, W = frames.shape
     p = config.pool
     if H % p or W % p:
@@ -414,7 +418,7 @@ def background_frame(frames: jax.Array) -> jax.Array:
     The static part of the scene (walls, most blocks) estimated from pixels
     only; :func:`mask_objects` paints learned objects over with it.
     """
-    frames = _check_frames(frames)
+    frames = check_frames(frames)
     med = jnp.median(frames.astype(jnp.float32), axis=0)
     return med.astype(frames.dtype) if jnp.issubdtype(frames.dtype, jnp.integer) else med
 
@@ -446,7 +450,7 @@ def mask_objects(
     Returns:
         frames with the boxes replaced by ``background``.
     """
-    frames = _check_frames(frames)
+    frames = check_frames(frames)
     positions = jnp.asarray(positions, jnp.float32)
     if positions.ndim == 2:
         positions = positions[:, None, :]

@@ -7,11 +7,8 @@ of level n-1. Each level is an :class:`OptionSet`: K options sharing a source
 and a target object, their hypotheses (termination sets, Eq. 5) and the
 stacked parameters of an :class:`hypejax.networks.OptionSetPolicy`.
 
-Objects are located by a :class:`Perception`: a slice of the env's
-perfect-perception state vector, a learned extractor (any
-``fn(params, obs) -> float[2]``, e.g. the CNNs of ``hypejax/extractors.py``),
-or the abstract primitive-action object, whose "position" is
-``(last primitive action, 0)``.
+Objects are located by a :class:`hypejax.perception.Perception` (a slice of
+the state vector, a learned extractor, or the primitive-action object).
 
 :func:`act` runs a top-level option for one env step down to a primitive
 action; :class:`OptionEnv` turns "learn option set K at level n" into an MDP of
@@ -21,7 +18,7 @@ the env API (:mod:`envs.core`) that the generic PPO can train.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -29,101 +26,15 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import Box, Environment
+from hypejax import checkpoint
 from hypejax import rewards
 from hypejax.networks import NUM_FEATURES, object_features, option_observation
+from hypejax.perception import Perception, locate
 from hypejax.proposal import Hypotheses
-
-PERCEPTION_KINDS = ("state", "extractor", "action")
-
-
-# ------------------------------------------------------------------ perception
-@struct.dataclass
-class Perception:
-    """Where an object's (row, col) position comes from.
-
-    kind: static, one of ``"state"`` (``obs[start:start + 2]`` of a flat
-      state vector), ``"extractor"`` (``extractor(params, obs) -> float[2]``)
-      or ``"action"`` (the abstract primitive-action object).
-    params: pytree of the extractor (e.g. CNN weights); None otherwise.
-    """
-
-    kind: str = struct.field(pytree_node=False, default="state")
-    start: int = struct.field(pytree_node=False, default=0)
-    extractor: Callable | None = struct.field(pytree_node=False, default=None)
-    params: Any = None
-
-    @property
-    def abstract(self) -> bool:
-        return self.kind == "action"
-
-
-def state_slice(start: int) -> Perception:
-    """Perfect perception: the object is ``obs[start:start+2]`` (row, col)."""
-    if not isinstance(start, int) or start < 0:
-        raise ValueError(f"start must be a non-negative int, got {start!r}")
-    return Perception(kind="state", start=start)
-
-
-def learned(extractor: Callable, params: Any) -> Perception:
-    """A learned object extractor ``extractor(params, obs) -> float[2]`` (row,
-    col pixels). ``extractor`` must be a pure, hashable callable (a module-level
-    function or a ``functools.partial`` of one); ``params`` is its pytree."""
-    if not callable(extractor):
-        raise TypeError(f"extractor must be callable, got {type(extractor).__name__}")
-    return Perception(kind="extractor", extractor=extractor, params=params)
-
-
-@dataclasses.dataclass(frozen=True)
-class ExtractorFn:
-    """``fn(params, obs) -> float32[2]`` running a CNN of
-    :mod:`hypejax.extractors` on one frame ``obs`` [H, W]. A frozen dataclass,
-    so equal configs hash equal and share compiled code."""
-
-    config: Any = None
-
-    def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
-        from hypejax import extractors  # imported lazily: optional stage
-
-        config = self.config if self.config is not None else extractors.ExtractorConfig()
-        return extractors.apply_extractor(params, jnp.asarray(obs)[None], config)[0]
-
-
-def from_extractor(params: Any, config: Any = None) -> Perception:
-    """Perception by a learned CNN of :mod:`hypejax.extractors` (``params`` from
-    object discovery, ``config`` its ``ExtractorConfig``; None = default)."""
-    return learned(ExtractorFn(config), params)
-
-
-def primitive_actions() -> Perception:
-    """The abstract primitive-action object; its position is (last action, 0)."""
-    return Perception(kind="action")
-
-
-def locate(perception: Perception, obs: jax.Array, last_action: jax.Array) -> jax.Array:
-    """Position of the object seen by ``perception``: float32[2].
-
-    ``obs`` is one (unbatched) base-env observation; ``last_action`` int32[]
-    is the previous primitive action (used by the abstract action object).
-    """
-    if perception.kind == "state":
-        obs = jnp.asarray(obs)
-        if obs.ndim != 1 or obs.shape[0] < perception.start + 2:
-            raise ValueError(
-                f"state perception obs[{perception.start}:{perception.start + 2}] needs a "
-                f"flat state vector, got obs of shape {obs.shape}"
-            )
-        return obs[perception.start : perception.start + 2].astype(jnp.float32)
-    if perception.kind == "extractor":
-        pos = jnp.asarray(perception.extractor(perception.params, obs), jnp.float32)
-        if pos.shape != (2,):
-            raise ValueError(f"extractor must return a (row, col) of shape (2,), got {pos.shape}")
-        return pos
-    if perception.kind == "action":
-        return jnp.stack([jnp.asarray(last_action, jnp.float32), jnp.float32(0.0)])
-    raise ValueError(f"unknown perception kind {perception.kind!r}; expected {PERCEPTION_KINDS}")
 
 
 # ------------------------------------------------------------------ levels
+@checkpoint.register
 @struct.dataclass
 class OptionSet:
     """One level of the hierarchy: K options moving ``target`` via ``source``.
@@ -202,6 +113,7 @@ def option_set(
     )
 
 
+@checkpoint.register
 @struct.dataclass
 class Hierarchy:
     """Option hierarchy [Omega_1, ..., Omega_n] over ``num_primitives`` actions."""

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hypejax.changepoints import direction_changes
+
 __all__ = [
     "proximity_eligible",
     "action_eligible",
@@ -28,6 +30,8 @@ __all__ = [
     "f1_precision_recall",
     "f1_score",
     "correlated_interactions",
+    "changes_and_eligible",
+    "motion_mask",
 ]
 
 
@@ -199,3 +203,56 @@ def correlated_interactions(c: jax.Array, e: jax.Array) -> jax.Array:
     if c.shape != e.shape:
         raise ValueError(f"c and e shapes differ: {c.shape} vs {e.shape}")
     return c & e
+
+
+# ------------------------------------------------------ masks over a dataset
+def changes_and_eligible(
+    tar: np.ndarray,
+    valid: np.ndarray,
+    direction_threshold: float,
+    *,
+    actions: np.ndarray | None = None,
+    source: np.ndarray | None = None,
+    eps_prox: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Host-side masks of a recording for Eqs. (2)-(4): ``(c, e)`` bool[T].
+
+    ``c``: changepoints of the target track ``tar`` f32[T, 2] (a velocity
+    change above ``direction_threshold`` px/frame; frames t-1, t, t+1 in one
+    episode, ``valid`` bool[T] False on the first frame after a reset). ``e``:
+    the source's eligible times, valid ones only: action changes of
+    ``actions`` int[T] (an abstract source) or proximity within ``eps_prox``
+    px of ``source`` f32[T, 2].
+    """
+    valid = np.asarray(valid, bool)
+    c = np.asarray(direction_changes(jnp.asarray(tar), direction_threshold))
+    c = c & valid & np.concatenate([[False], valid[:-1]]) & np.concatenate([valid[1:], [False]])
+    if (actions is None) == (source is None):
+        raise ValueError("changes_and_eligible needs exactly one of actions (abstract source) or source")
+    if actions is not None:
+        e = np.asarray(action_eligible(jnp.asarray(actions)))
+    else:
+        e = np.asarray(proximity_eligible(jnp.asarray(source, jnp.float32), jnp.asarray(tar), eps_prox))
+    return c.astype(bool), (e & valid).astype(bool)
+
+
+def motion_mask(tar: np.ndarray, valid: np.ndarray, jump_max: float,
+                speed_factor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Which transitions of a target track are motions: ``(motion bool[T],
+    step f32[T])``, step t the length (px) of ``tar[t+1] - tar[t]``.
+
+    A transition across a reset is none, nor is a jump longer than
+    ``jump_max`` px (a respawn, a vision failure: Sec. III.B's "spurious
+    changepoints") or, with ``speed_factor`` > 0, longer than that many times
+    the track's median speed (over steps of 0.5 px or more): a lost and
+    re-found track. A changepoint is a change between two motions, so the
+    step before t must be a motion too.
+    """
+    valid = np.asarray(valid, bool)
+    step = np.linalg.norm(np.diff(tar, axis=0, append=tar[-1:]), axis=-1)
+    if speed_factor > 0:
+        moving = step[valid & (step >= 0.5) & (step <= jump_max)]
+        if moving.size:
+            jump_max = min(jump_max, speed_factor * float(np.median(moving)))
+    prev = np.concatenate([[np.inf], step[:-1]])
+    return valid & np.concatenate([valid[1:], [False]]) & (step <= jump_max) & (prev <= jump_max), step

@@ -21,6 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hypejax import checkpoint
 from hypejax.initializers import orthogonal
 
 # Order of the features psi_l in :func:`object_features`.
@@ -98,6 +99,7 @@ def _check_flat(x: jax.Array, name: str) -> jax.Array:
     return x
 
 
+@checkpoint.register
 class MeanEmbeddingPolicy(nn.Module):
     """Eq. (7): logits = W_ff (1/L) sum_l ReLU(W_emb psi_l + b_emb) + b_ff.
 
@@ -129,6 +131,7 @@ class MeanEmbeddingPolicy(nn.Module):
         return logits, value[..., 0]
 
 
+@checkpoint.register
 class MLPPolicy(nn.Module):
     """MLP actor and critic (separate towers, tanh): float[..., F] ->
     ``(logits float[..., A], value float[...])``."""
@@ -151,6 +154,7 @@ class MLPPolicy(nn.Module):
         return logits, value[..., 0]
 
 
+@checkpoint.register
 class OptionSetPolicy(nn.Module):
     """K independent option policies with stacked parameters.
 
@@ -219,3 +223,31 @@ def option_observation(k: Any, num_options: int, features: Any) -> jax.Array:
 def option_params(params: Any, k: int) -> Any:
     """Parameters of head k of an :class:`OptionSetPolicy` (leading axis dropped)."""
     return jax.tree.map(lambda p: p[k], params)
+
+
+@checkpoint.register
+class ESOptionMLP(nn.Module):
+    """One option's small policy for CMA-ES: features float[..., F] ->
+    ``(logits float[..., A], value float[...] = 0)`` (one tanh hidden layer,
+    or linear with ``hidden=0``; the zero value makes it a drop-in head of :class:`OptionSetPolicy`).
+
+    ``inputs`` (static): names of the ``object_features`` rows to use
+    (``F`` must then be ``2 * NUM_FEATURES``); None uses all F inputs. Fewer
+    inputs is a smaller search space for CMA-ES."""
+
+    num_actions: int
+    hidden: int = 64
+    inputs: tuple | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        if self.inputs is not None:
+            if x.shape[-1] != 2 * NUM_FEATURES:
+                raise ValueError(
+                    f"ESOptionMLP with inputs={self.inputs} expects {2 * NUM_FEATURES} features, "
+                    f"got {x.shape[-1]}"
+                )
+            x = x[..., list(feature_indices(self.inputs))]
+        h = nn.tanh(nn.Dense(self.hidden, name="hidden")(x)) if self.hidden else x
+        logits = nn.Dense(self.num_actions, name="out")(h)
+        return logits, jnp.zeros(logits.shape[:-1], logits.dtype)

@@ -30,9 +30,11 @@ from flax import struct
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import BayesianGaussianMixture
 
+from hypejax import checkpoint
 from hypejax.interactions import proximity_eligible
 
 
+@checkpoint.register
 @struct.dataclass
 class Hypotheses:
     """K hypothesised displacements of a target object, sorted by count.

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import envs
-from hypejax import data
+from hypejax import data, rollouts
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +102,7 @@ def test_collect_with_sweep_policy(breakout):
 def test_concatenate_marks_seam(random_data):
     a = jax.tree.map(lambda x: x[:100], random_data)
     b = jax.tree.map(lambda x: x[100:150], random_data)
-    c = data.concatenate([a, b])
+    c = rollouts.concatenate([a, b])
     assert len(c) == 150 and bool(c.done[99])
     np.testing.assert_array_equal(c.frames[100:], b.frames)
 
@@ -121,4 +121,4 @@ def test_bad_input(breakout):
     with pytest.raises(TypeError, match="callable"):
         data.collect_with_policy(env, params, key, 10, policy=3)
     with pytest.raises(ValueError, match="at least one"):
-        data.concatenate([])
+        rollouts.concatenate([])

@@ -176,8 +176,8 @@ def test_diverging_candidates_get_finite_bad_fitness(breakout_data):
     # A NaN or overflowing candidate in the population: its fitness is the
     # large finite BAD_FITNESS and the CMA-ES state stays finite.
     cfg = dc.PADDLE_SEARCH
-    es, es_params, step = dc._search_program(dc._program_key(cfg), True)
-    x, e_all, src = dc._prepare(breakout_data.frames, breakout_data.actions, cfg.extractor, True)
+    es, es_params, step = dc.search_program(dc.program_key(cfg), True)
+    x, e_all, src = dc.prepare_search(breakout_data.frames, breakout_data.actions, cfg.extractor, True)
     flat0 = ex.flatten_params(ex.init_extractor(jax.random.PRNGKey(0), cfg.extractor))
     pop = jnp.tile(flat0, (cfg.population, 1))
     pop = pop.at[0].set(jnp.nan).at[1].set(1e30)

@@ -15,7 +15,10 @@ from hypothesis import strategies as st
 
 import envs
 from hypejax import evaluation as ev
+from hypejax import perception as pe
 from hypejax import hierarchy as H
+from hypejax import rollouts
+from hypejax.networks import ESOptionMLP
 from hypejax.ppo import NonFiniteLossError, PPOConfig
 from hypejax.es_policy import ESConfig
 from hypejax.proposal import ProposalConfig, make_hypotheses, propose
@@ -39,8 +42,8 @@ def pusher():
 def tiny_result(pusher):
     env, params = pusher
     return ev.learn_option_set(
-        jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-        H.state_slice(0), GRIPPER, TINY,
+        jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+        pe.state_slice(0), GRIPPER, TINY,
     )
 
 
@@ -125,8 +128,8 @@ def test_learn_option_set_shapes_and_frames(tiny_result):
 def test_learn_option_set_deterministic(pusher, tiny_result):
     env, params = pusher
     again = ev.learn_option_set(
-        jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-        H.state_slice(0), GRIPPER, TINY,
+        jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+        pe.state_slice(0), GRIPPER, TINY,
     )
     for x, y in zip(jax.tree.leaves(tiny_result.causal), jax.tree.leaves(again.causal)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -156,8 +159,8 @@ def test_measure_random_is_uniform_rate(pusher):
     """A random policy over 5 primitives moves the gripper up on ~1/5 of steps."""
     env, params = pusher
     hyps = make_hypotheses([[-3, 0]], 0.5)
-    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=H.primitive_actions(),
-                           target=H.state_slice(0), hypotheses=hyps)
+    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.primitive_actions(),
+                           target=pe.state_slice(0), hypotheses=hyps)
     oenv = H.OptionEnv(env, op, H.OptionEnvConfig(use_changepoint=False))
     r, hit = jax.jit(lambda k: ev.measure_options(k, oenv, op, None, None, 8, 100))(jax.random.key(1))
     assert r.shape == (1,) and 0.12 < float(r[0]) < 0.26
@@ -170,8 +173,8 @@ def test_nan_learner_raises_naming_option_set(pusher, tiny_result):
     bad = dataclasses.replace(TINY, name="poisoned-gripper")
     poisoned = jax.tree.map(lambda p: p * jnp.nan, tiny_result.trained.params)
     with pytest.raises(NonFiniteLossError, match="poisoned-gripper"):
-        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-                            H.state_slice(0), GRIPPER, bad, init_params=poisoned)
+        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                            pe.state_slice(0), GRIPPER, bad, init_params=poisoned)
 
 
 def test_no_correlated_interactions_no_option_set(pusher):
@@ -180,8 +183,8 @@ def test_no_correlated_interactions_no_option_set(pusher):
     target = np.stack([np.arange(T, dtype=float), np.zeros(T)], 1)
     hyps = propose(None, target, np.zeros(T, bool), np.ones(T, bool), ProposalConfig())
     assert hyps.num == 0
-    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-                              H.state_slice(0), hyps, TINY)
+    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                              pe.state_slice(0), hyps, TINY)
     assert res.option_set is None and res.trained is None and res.frames == 0
     assert "gripper" in res.reason and "no correlated interactions" in res.reason
     assert res.causal.passed.shape == (0,) and not bool(res.causal.confirmed)
@@ -196,8 +199,8 @@ def test_es_learner_tiny(pusher):
                     episode_length=8, hidden=4),
     )
     hyps = make_hypotheses([[-3, 0], [3, 0]], 0.5)
-    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-                              H.state_slice(0), hyps, cfg)
+    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                              pe.state_slice(0), hyps, cfg)
     # K searches, (population + mean) x episodes x length steps per generation.
     assert res.train_frames == 2 * 2 * (4 + 1) * 1 * 8
     assert res.metrics["best_fitness"].shape == (2, 2)
@@ -207,24 +210,24 @@ def test_es_learner_tiny(pusher):
 def test_bad_inputs(pusher):
     env, params = pusher
     with pytest.raises(TypeError, match="EvaluationConfig"):
-        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-                            H.state_slice(0), GRIPPER, {"learner": "ppo"})
+        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                            pe.state_slice(0), GRIPPER, {"learner": "ppo"})
     with pytest.raises(TypeError, match="Hypotheses"):
-        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-                            H.state_slice(0), np.zeros((2, 2)), TINY)
+        ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                            pe.state_slice(0), np.zeros((2, 2)), TINY)
 
 
 def test_es_option_mlp_inputs_select_feature_rows():
     from hypejax.networks import NUM_FEATURES
 
-    full = ev.ESOptionMLP(num_actions=3, hidden=5)
-    sub = ev.ESOptionMLP(num_actions=3, hidden=5, inputs=("relative", "target_velocity"))
+    full = ESOptionMLP(num_actions=3, hidden=5)
+    sub = ESOptionMLP(num_actions=3, hidden=5, inputs=("relative", "target_velocity"))
     x = jax.random.normal(jax.random.key(0), (7, 2 * NUM_FEATURES))
     p = sub.init(jax.random.key(1), x[0])
     assert p["params"]["hidden"]["kernel"].shape == (4, 5)
     # Same weights on the picked columns (rows 2 and 4 of [5, 2]) == the sub-MLP.
     picked = x.reshape(7, NUM_FEATURES, 2)[:, [2, 4]].reshape(7, 4)
-    small = ev.ESOptionMLP(num_actions=3, hidden=5)
+    small = ESOptionMLP(num_actions=3, hidden=5)
     np.testing.assert_allclose(sub.apply(p, x)[0], small.apply(p, picked)[0], rtol=1e-6)
     assert full.init(jax.random.key(1), x[0])["params"]["hidden"]["kernel"].shape == (10, 5)
     with pytest.raises(ValueError, match="expects 10 features"):
@@ -240,19 +243,24 @@ def test_es_config_fields_validated():
         ev.EvaluationConfig(es_select="median")
 
 
-def test_extrinsic_scores_of_held_options():
+def test_episodes_of_held_options():
     # Empty hierarchies: the "options" are the primitive actions.
+    env, params = envs.make("Breakout-state")
     h4 = H.hierarchy(4)
-    a = ev.breakout_game_score(jax.random.key(0), h4, 0, games=4, steps=400)
-    assert a == ev.breakout_game_score(jax.random.key(0), h4, 0, games=4, steps=400) >= 0.0
-    # A parked paddle loses its 5 balls in ~400 steps and hits few blocks;
-    # any reward needs a step: scores grow with the cap and stay <= it.
-    short = ev.breakout_game_score(jax.random.key(0), h4, None, games=4, steps=30)
-    assert short <= 30 and a <= 400
-    ret, won = ev._hold_option_episodes(jax.random.key(1), "Pusher", H.hierarchy(5), None, 8, None, False)
-    assert ret.shape == won.shape == (8,) and set(np.unique(ret)) <= {0.0, 1.0}
+    ret, won = rollouts.episodes(env, params, jax.random.key(0), h4, 4, 400)
+    assert ret.shape == won.shape == (4, 4)
+    again, _ = rollouts.episodes(env, params, jax.random.key(0), h4, 4, 400)
+    np.testing.assert_array_equal(ret, again)
+    # Any block needs a step: returns stay <= the cap; a shorter cap scores less.
+    short, _ = rollouts.episodes(env, params, jax.random.key(0), h4, 4, 30, random_policy=True)
+    assert short.shape == (1, 4) and (short <= 30).all() and (ret <= 400).all()
+    np.testing.assert_array_equal(won, ret > 0)
+    np.testing.assert_allclose(rollouts.score_options(env, params, jax.random.key(0), h4, 4, 400),
+                               ret.mean(axis=1), rtol=1e-6)
+    penv, pparams = envs.make("Pusher")
+    ret, won = rollouts.episodes(penv, pparams, jax.random.key(1), H.hierarchy(5), 8, None, random_policy=True)
+    assert ret.shape == won.shape == (1, 8) and set(np.unique(ret)) <= {0.0, 1.0}
     np.testing.assert_array_equal(ret > 0, won)
-    assert ev.pusher_success_rate(jax.random.key(1), H.hierarchy(5), None, 8, greedy=False) == won.mean()
 
 
 # ------------------------------------------------------------------ Occam order
@@ -268,7 +276,7 @@ def test_feature_indices_name_rows_and_scalars():
         feature_indices(("relative", "relative.row"))
     # The scalar picks the same column as its row does.
     x = jnp.arange(10.0)
-    sub = ev.ESOptionMLP(num_actions=2, hidden=0, inputs=("relative.col",))
+    sub = ESOptionMLP(num_actions=2, hidden=0, inputs=("relative.col",))
     p = sub.init(jax.random.key(0), x)
     assert p["params"]["out"]["kernel"].shape == (1, 2)  # linear: no hidden layer
     np.testing.assert_allclose(sub.apply(p, x)[0], x[5] * p["params"]["out"]["kernel"][0] + p["params"]["out"]["bias"])
@@ -306,8 +314,8 @@ def _ladder_run(pusher, eps_causal):
         es_ladder=(ev.PolicyClass("controlled", 0, 30), ev.PolicyClass(None, 4, 30)),
     )
     hyps = make_hypotheses([[-3, 0], [3, 0]], 0.5)
-    return ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), H.primitive_actions(),
-                               H.state_slice(0), hyps, cfg)
+    return ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                               pe.state_slice(0), hyps, cfg)
 
 
 def test_occam_ladder_stops_at_the_simplest_class_that_passes(pusher):
@@ -339,8 +347,8 @@ def test_margin_fitness_weights_each_reward_by_its_distance_inside_eps_prox(push
     # the margin fitness is the margin itself: 1 - ||block - gripper|| / 100.
     hyps = make_hypotheses([[0.0, 0.0]], 100.0)
     ocfg = H.OptionEnvConfig(switch_every=1000, eps_prox=100.0, use_changepoint=False)
-    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=H.state_slice(0),
-                           target=H.state_slice(2), hypotheses=hyps)
+    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.state_slice(0),
+                           target=pe.state_slice(2), hypotheses=hyps)
     oenv = H.OptionEnv(env, op, ocfg)
     plain = ev._FixedOption(oenv, features_only=True)
     margin = ev._FixedOption(oenv, features_only=True, margin=True)

@@ -7,20 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hypejax.hierarchy import (
-    OptionEnv,
-    OptionEnvConfig,
-    OptionEnvParams,
-    act,
-    from_extractor,
-    hierarchy,
-    learned,
-    init_hstate,
-    locate,
-    option_set,
-    primitive_actions,
-    state_slice,
-)
+from hypejax.hierarchy import OptionEnv, OptionEnvConfig, OptionEnvParams, act, hierarchy, init_hstate, option_set
+from hypejax.perception import from_extractor, learned, locate, primitive_actions, state_slice
 from hypejax.networks import NUM_FEATURES, MLPPolicy, OptionSetPolicy
 from hypejax.proposal import make_hypotheses
 

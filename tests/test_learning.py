@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from hypejax import evaluation as ev
+from experiments import perfect_perception as pp
 
 pytestmark = pytest.mark.slow
 
@@ -22,12 +22,12 @@ def _match(means, expected, tol):
 
 @pytest.fixture(scope="module")
 def pusher():
-    return ev.learn_pusher_hierarchy(jax.random.key(0), verbose=True)
+    return pp.learn_pusher_hierarchy(jax.random.key(0), verbose=True)
 
 
 @pytest.fixture(scope="module")
 def breakout():
-    return ev.learn_breakout_hierarchy(jax.random.key(0), verbose=True)
+    return pp.learn_breakout_hierarchy(jax.random.key(0), verbose=True)
 
 
 def test_pusher_gripper_options(pusher):

@@ -16,9 +16,12 @@ import numpy as np
 import pytest
 
 import envs
-from hypejax import checkpoint, loop
+from hypejax import checkpoint, loop, stages
+from hypejax import proposal as prop
 from hypejax import discovery as disc
 from hypejax import evaluation as ev
+from hypejax import perception as pe
+from hypejax import hierarchy, rollouts
 
 
 def tiny_pusher(**kw) -> loop.HyPEConfig:
@@ -33,7 +36,7 @@ def tiny_pusher(**kw) -> loop.HyPEConfig:
     cfg = loop.HyPEConfig(
         env_name="Pusher", perception="state", random_frames=400, hold_mean=3.0, record_frames=200,
         eps_f1_state=(0.2, 0.02), eps_prox=8.0,
-        proposal=dataclasses.replace(loop.prop.ProposalConfig(), min_count=5),
+        proposal=dataclasses.replace(prop.ProposalConfig(), min_count=5),
         evaluation=(e,), reward_threshold=2.0, score_envs=2, score_steps=32,
         frame_budget=50_000, max_iterations=2,
     )
@@ -112,8 +115,7 @@ def test_resume_after_first_stage_equals_uninterrupted_short(tmp_path, short):
     assert [s["name"] for s in r2.stages] == [s["name"] for s in full.stages]
     assert decisions(r2.log) == decisions(full.log)
     assert r2.ledger == full.ledger
-    for k in full.data:
-        np.testing.assert_array_equal(r2.data[k], full.data[k])
+    assert_trees_equal(r2.data, full.data)
 
 
 @pytest.mark.slow
@@ -142,8 +144,7 @@ def test_resume_after_first_stage_equals_uninterrupted(tmp_path, uninterrupted):
     assert_trees_equal(level_params(r2), level_params(full))
     assert decisions(r2.log) == decisions(full.log)
     assert r2.ledger == full.ledger
-    for k in full.data:
-        np.testing.assert_array_equal(r2.data[k], full.data[k])
+    assert_trees_equal(r2.data, full.data)
     lines = [json.loads(l) for l in (tmp_path / loop.LOG_NAME).read_text().splitlines()]
     assert decisions(lines) == decisions(full.log)
     # Resuming the finished snapshot rebuilds the same hierarchy from disk.
@@ -166,10 +167,12 @@ def test_corrupted_checkpoint_is_refused(short, tmp_path):
 
     d, _ = short
     shutil.copytree(d, tmp_path / "run")
-    last = sorted((tmp_path / "run" / "stages").iterdir())[-1]
-    raw = bytearray((last / "arrays.npz").read_bytes())
+    # The random-data stage holds D's first chunk, which every later stage needs
+    # (a torn *last* stage is skipped instead: see the test below).
+    first = sorted((tmp_path / "run" / "stages").iterdir())[0]
+    raw = bytearray((first / "arrays.npz").read_bytes())
     raw[len(raw) // 2] ^= 0xFF
-    (last / "arrays.npz").write_bytes(bytes(raw))
+    (first / "arrays.npz").write_bytes(bytes(raw))
     with pytest.raises(checkpoint.CheckpointError, match="corrupted"):
         loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=tmp_path / "run",
                  resume=True, verbose=False)
@@ -248,7 +251,7 @@ def test_exhausted_sources_record_more_data_and_retry(tmp_path, retries):
     ex = [x for x in r.log if x["event"] == "sources_exhausted"]
     assert [x["retries"] for x in ex] == list(range(retries + 1))
     assert r.ledger.get("record", 0) == retries * cfg.record_frames
-    assert len(r.data["actions"]) == cfg.random_frames + retries * cfg.record_frames
+    assert len(r.data.actions) == cfg.random_frames + retries * cfg.record_frames
 
 
 def test_max_retries_is_validated():
@@ -266,10 +269,14 @@ def _tiny_reward_eval() -> ev.EvaluationConfig:
 def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_level(tmp_path):
     cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=4)
     env, params = envs.make("Pusher")
-    lp = loop._Loop(env, params, cfg, jax.random.PRNGKey(0), tmp_path, verbose=False)
-    while lp.hier.depth < 1 and not lp.s["finished"]:
-        lp.step()
-    assert lp.hier.depth == 1 and lp.s["objects"][-1]["name"] == "s0"
+    ctx = stages.Context(env, params, cfg)
+    # Stages driven directly: Alg. 1 until the gripper's level is added.
+    state = stages.LoopState(hierarchy=hierarchy.hierarchy(env.num_actions))
+    while state.hierarchy.depth < 1 and not state.finished:
+        _, stage = loop.next_stage(state)
+        state, _ = stage(ctx, state, jax.random.fold_in(jax.random.PRNGKey(0), state.stage))
+        state = dataclasses.replace(state, stage=state.stage + 1)
+    assert state.hierarchy.depth == 1 and state.objects[-1].name == "s0"
     # D where the gripper (s0) is beside the block (s2) all the time but near
     # the target (s4) only when the reward changes: both pairs are proximate
     # at every reward change (precision 1), only s4's proximity is specific.
@@ -284,31 +291,30 @@ def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_leve
     reward[hits] = 1.0
     done = np.zeros(t, bool)
     done[hits] = True
-    lp.data_chunks.append(dict(obs=obs, actions=np.zeros(t, np.int32), options=np.zeros(t, np.int32),
-                               done=done, reward=reward))
-    lp.s["phase"] = "reward"
-    lp.step()
-    props = {x["target"]: x for x in lp.log if x["event"] == "reward_proposal"}
+    d = rollouts.Dataset(obs=obs, actions=np.zeros(t, np.int32), options=np.zeros(t, np.int32), done=done,
+                         life_lost=np.zeros(t, bool), reward=reward)
+    # Every physical source tried: Alg. 1 turns to the reward object.
+    state = dataclasses.replace(state, data=(d,), source=len(state.sources()), needs_data=False, candidate=None)
+    assert loop.next_stage(state)[0] == "propose_reward"
+    state, events = stages.propose_reward(ctx, state, jax.random.PRNGKey(1))
+    props = {f["target"]: f for e, f in events if e == "reward_proposal"}
     assert set(props) == {"s2", "s4"}
     assert props["s2"]["diagnostics"]["precision"] == props["s4"]["diagnostics"]["precision"] == 1.0
     assert props["s4"]["diagnostics"]["f1"] > props["s2"]["diagnostics"]["f1"]
-    assert lp.s["candidate"]["kind"] == "reward" and lp.s["candidate"]["target"] == "s4"
-    np.testing.assert_allclose(np.asarray(lp.hyps.means), [[1.0]])
-    lp.step()  # learn and test the reward options (always confirmed here)
-    ev_rec = [x for x in lp.log if x["event"] == "evaluation"][-1]
+    assert state.candidate.kind == "reward" and state.candidate.partner == "s4"
+    np.testing.assert_allclose(np.asarray(state.candidate.hypotheses.means), [[1.0]])
+    assert loop.next_stage(state)[0] == "evaluate_reward"
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(2))  # always confirmed here
+    ev_rec = [f for e, f in events if e == "evaluation"][-1]
     assert ev_rec["target"] == "reward" and ev_rec["partner"] == "s4" and ev_rec["confirmed"]
-    assert lp.s["ledger"]["evaluate_reward"] == ev_rec["frames"] > 0
-    assert lp.hier.depth == 2 and lp.s["levels"][-1]["kind"] == "reward"
-    top = lp.hier.levels[-1]
-    assert top.source.start == 0 and top.target.start == 4 and top.num_actions == lp.hier.levels[0].num_options
+    assert dict(state.ledger)["evaluate_reward"] == ev_rec["frames"] > 0
+    assert state.hierarchy.depth == 2 and state.levels[-1].kind == "reward"
+    top = state.hierarchy.levels[-1]
+    assert top.source.start == 0 and top.target.start == 4 and top.num_actions == state.hierarchy.levels[0].num_options
     # Not a located object: the reward level adds no discovery source.
-    assert [o["name"] for o in lp.s["objects"]] == ["s0"]
-    loop._save_final(lp)
-    h, objects = loop.load_hierarchy(tmp_path)
-    assert h.depth == 2 and h.levels[-1].target.start == 4
-    assert_trees_equal(jax.tree.map(np.asarray, h.levels[-1].params), jax.tree.map(np.asarray, top.params))
-    # No reward stage on top of a reward level.
-    assert not lp._wants_reward_stage()
+    assert [o.name for o in state.objects] == ["s0"]
+    # Added: Alg. 1 records data with the new options next (or has finished).
+    assert state.finished or loop.next_stage(state)[0] == "record"
 
 
 def test_reward_evaluation_is_validated():
@@ -321,11 +327,11 @@ def test_reward_evaluation_is_validated():
 
 
 def test_reward_lower_bound():
-    lb = loop.reward_lower_bound([100.0, 0.0, 4.0], [1000.0, 50.0, 0.0], 1.645)
+    lb = stages.reward_lower_bound([100.0, 0.0, 4.0], [1000.0, 50.0, 0.0], 1.645)
     np.testing.assert_allclose(lb, [(100 - 1.645 * 10) / 1000, 0.0, 0.0])
-    assert loop.reward_lower_bound([100.0], [1000.0], 0.0)[0] == pytest.approx(0.1)
+    assert stages.reward_lower_bound([100.0], [1000.0], 0.0)[0] == pytest.approx(0.1)
     # More evidence at the same rate gives a tighter (higher) bound.
-    assert loop.reward_lower_bound([400.0], [4000.0], 1.645)[0] > lb[0]
+    assert stages.reward_lower_bound([400.0], [4000.0], 1.645)[0] > lb[0]
     with pytest.raises(ValueError, match="stop_rule"):
         tiny_pusher(stop_rule="games")
     with pytest.raises(ValueError, match="stop_z"):
@@ -347,3 +353,98 @@ def test_evaluation_stop_rule_reads_the_causal_rollouts_and_charges_no_frames(tm
     assert added["stop_rule"] == "evaluation" and added["score_frames"] == 0
     ev_rec = [r for r in res.log if r["event"] == "evaluation"][0]
     assert res.ledger[[k for k in res.ledger if k.startswith("evaluate_")][0]] == ev_rec["frames"]
+
+
+def _stage_dirs(d):
+    return sorted(p for p in (d / "stages").iterdir() if not p.name.startswith("."))
+
+
+def test_torn_stage_folder_resumes_from_the_stage_before(short, tmp_path):
+    """A run killed (or out of disk) while a stage checkpoint was written
+    leaves a folder without a complete manifest: resume skips it, reports it
+    and continues from the previous complete stage, as the uninterrupted run."""
+    import shutil
+
+    d, full = short
+    run = tmp_path / "run"
+    shutil.copytree(d, run)
+    torn = _stage_dirs(run)[-1]
+    (torn / "manifest.json").unlink()
+    lines = []
+    # Only the torn stage is left to run.
+    r = loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=run, resume=True,
+                 verbose=False, progress_fn=lambda i, text: lines.append(text))
+    assert any("incomplete" in t and torn.name in t for t in lines)
+    assert [s["name"] for s in r.stages] == [s["name"] for s in full.stages]
+    assert decisions(r.log) == decisions(full.log)
+    assert (torn / "manifest.json").exists()  # rewritten by the resumed run
+
+
+def test_edited_manifest_is_refused(short, tmp_path):
+    import shutil
+
+    d, _ = short
+    run = tmp_path / "run"
+    shutil.copytree(d, run)
+    first = _stage_dirs(run)[0]
+    text = (first / "manifest.json").read_text()
+    assert '"random_frames": 400' not in text  # frames live in the ledger
+    edited = text.replace('"stage_index": 0', '"stage_index": 0 ', 1).replace('400', '408', 1)
+    assert edited != text
+    (first / "manifest.json").write_text(edited)
+    with pytest.raises(checkpoint.CheckpointError, match="edited|corrupted"):
+        loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=run, resume=True,
+                 verbose=False)
+
+
+@pytest.mark.parametrize("stage_id", ["../../outside", "/tmp/elsewhere"])
+def test_data_paths_outside_the_run_dir_are_refused(short, tmp_path, stage_id):
+    import shutil
+
+    d, _ = short
+    run = tmp_path / "run"
+    shutil.copytree(d, run)
+    last = _stage_dirs(run)[-1]
+    tree, meta = checkpoint.load_tree(last)
+    state = dataclasses.replace(tree["state"], data_stages=(stage_id,))
+    checkpoint.save_tree(last, dict(tree, state=state), meta)
+    with pytest.raises(checkpoint.CheckpointError, match="outside|inside"):
+        loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=run, resume=True,
+                 verbose=False)
+
+
+def test_a_checkpoint_without_loop_state_is_refused(short, tmp_path):
+    import shutil
+
+    d, _ = short
+    run = tmp_path / "run"
+    shutil.copytree(d, run)
+    last = _stage_dirs(run)[-1]
+    _, meta = checkpoint.load_tree(last)
+    checkpoint.save_tree(last, {"state": {"stage": 3}}, meta)
+    with pytest.raises(checkpoint.CheckpointError, match="no loop state"):
+        loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=run, resume=True,
+                 verbose=False)
+
+
+def test_next_stage_follows_algorithm_1():
+    """Alg. 1's control flow as a function of the state alone."""
+    h = hierarchy.hierarchy(5)
+    s = stages.LoopState(hierarchy=h)
+    assert loop.next_stage(s)[0] == "random"
+    d = rollouts.Dataset(obs=np.zeros((4, 6), np.float32), actions=np.zeros(4, np.int32),
+                         options=np.zeros(4, np.int32), done=np.zeros(4, bool), life_lost=np.zeros(4, bool),
+                         reward=np.zeros(4, np.float32))
+    s = dataclasses.replace(s, data=(d,))
+    assert loop.next_stage(s) == ("discover_actions", stages.discover)
+    cand = stages.Candidate("object", "actions", "s0", 0.5, pe.state_slice(0))
+    s = dataclasses.replace(s, candidate=cand)
+    assert loop.next_stage(s) == ("propose_s0", stages.propose)
+    hyps = prop.Hypotheses(means=np.ones((1, 2), np.float32), eps=np.ones(1, np.float32),
+                                counts=np.ones(1, np.int32))
+    s = dataclasses.replace(s, candidate=dataclasses.replace(cand, hypotheses=hyps))
+    assert loop.next_stage(s) == ("evaluate_s0", stages.evaluate)
+    assert loop.next_stage(dataclasses.replace(s, needs_data=True)) == ("record", stages.record_data)
+    assert loop.next_stage(dataclasses.replace(s, finished=True)) is None
+    # Every source tried and the reward object wanted.
+    assert loop.next_stage(dataclasses.replace(s, candidate=None, source=1))[0] == "propose_reward"

@@ -1,0 +1,175 @@
+"""Perception: where an object's (row, col) position comes from (paper Sec. III.A).
+
+An object is located by a :class:`Perception`: a slice of the env's
+perfect-perception state vector, a learned extractor (any
+``fn(params, obs) -> float[2]``, e.g. the CNNs of :mod:`hypejax.extractors`,
+or a :class:`MaskedExtractor`), or the abstract primitive-action object, whose
+"position" is ``(last primitive action, 0)``.
+
+:func:`locate` finds one object on one observation (jittable, used inside
+rollouts); :func:`positions` runs it over a recorded dataset (host side, in
+chunks). Ground truth (``env.true_positions``) is never read here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from hypejax import checkpoint
+from hypejax import extractors as ex
+
+__all__ = [
+    "PERCEPTION_KINDS",
+    "Perception",
+    "state_slice",
+    "learned",
+    "ExtractorFn",
+    "from_extractor",
+    "primitive_actions",
+    "locate",
+    "MaskedExtractor",
+    "positions",
+]
+
+PERCEPTION_KINDS = ("state", "extractor", "action")
+
+
+# ------------------------------------------------------------------ perception
+@checkpoint.register
+@struct.dataclass
+class Perception:
+    """Where an object's (row, col) position comes from.
+
+    kind: static, one of ``"state"`` (``obs[start:start + 2]`` of a flat
+      state vector), ``"extractor"`` (``extractor(params, obs) -> float[2]``)
+      or ``"action"`` (the abstract primitive-action object).
+    params: pytree of the extractor (e.g. CNN weights); None otherwise.
+    """
+
+    kind: str = struct.field(pytree_node=False, default="state")
+    start: int = struct.field(pytree_node=False, default=0)
+    extractor: Callable | None = struct.field(pytree_node=False, default=None)
+    params: Any = None
+
+    @property
+    def abstract(self) -> bool:
+        return self.kind == "action"
+
+
+def state_slice(start: int) -> Perception:
+    """Perfect perception: the object is ``obs[start:start+2]`` (row, col)."""
+    if not isinstance(start, int) or start < 0:
+        raise ValueError(f"start must be a non-negative int, got {start!r}")
+    return Perception(kind="state", start=start)
+
+
+def learned(extractor: Callable, params: Any) -> Perception:
+    """A learned object extractor ``extractor(params, obs) -> float[2]`` (row,
+    col pixels). ``extractor`` must be a pure, hashable callable (a module-level
+    function or a ``functools.partial`` of one); ``params`` is its pytree."""
+    if not callable(extractor):
+        raise TypeError(f"extractor must be callable, got {type(extractor).__name__}")
+    return Perception(kind="extractor", extractor=extractor, params=params)
+
+
+@checkpoint.register
+@dataclasses.dataclass(frozen=True)
+class ExtractorFn:
+    """``fn(params, obs) -> float32[2]`` running a CNN of
+    :mod:`hypejax.extractors` on one frame ``obs`` [H, W]. A frozen dataclass,
+    so equal configs hash equal and share compiled code."""
+
+    config: Any = None
+
+    def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
+        config = self.config if self.config is not None else ex.ExtractorConfig()
+        return ex.apply_extractor(params, jnp.asarray(obs)[None], config)[0]
+
+
+def from_extractor(params: Any, config: Any = None) -> Perception:
+    """Perception by a learned CNN of :mod:`hypejax.extractors` (``params`` from
+    object discovery, ``config`` its ``ExtractorConfig``; None = default)."""
+    return learned(ExtractorFn(config), params)
+
+
+def primitive_actions() -> Perception:
+    """The abstract primitive-action object; its position is (last action, 0)."""
+    return Perception(kind="action")
+
+
+def locate(perception: Perception, obs: jax.Array, last_action: jax.Array) -> jax.Array:
+    """Position of the object seen by ``perception``: float32[2].
+
+    ``obs`` is one (unbatched) base-env observation; ``last_action`` int32[]
+    is the previous primitive action (used by the abstract action object).
+    """
+    if perception.kind == "state":
+        obs = jnp.asarray(obs)
+        if obs.ndim != 1 or obs.shape[0] < perception.start + 2:
+            raise ValueError(
+                f"state perception obs[{perception.start}:{perception.start + 2}] needs a "
+                f"flat state vector, got obs of shape {obs.shape}"
+            )
+        return obs[perception.start : perception.start + 2].astype(jnp.float32)
+    if perception.kind == "extractor":
+        pos = jnp.asarray(perception.extractor(perception.params, obs), jnp.float32)
+        if pos.shape != (2,):
+            raise ValueError(f"extractor must return a (row, col) of shape (2,), got {pos.shape}")
+        return pos
+    if perception.kind == "action":
+        return jnp.stack([jnp.asarray(last_action, jnp.float32), jnp.float32(0.0)])
+    raise ValueError(f"unknown perception kind {perception.kind!r}; expected {PERCEPTION_KINDS}")
+
+
+@checkpoint.register
+@dataclasses.dataclass(frozen=True)
+class MaskedExtractor:
+    """``fn(params, obs) -> float32[2]``: a discovered CNN that first paints over
+    the objects that were masked when it was discovered (Sec. III.A), so it
+    sees frames at run time as it saw them in discovery.
+
+    ``masks``: the extractor callables of those objects (each ``fn(params,
+    obs) -> float[2]``); params ``{"net": cnn, "masks": {"0": ..., "1": ...},
+    "background": [H, W] frame}``. Frozen and hashable, so equal extractors
+    share compiled code.
+    """
+
+    config: ex.ExtractorConfig = ex.ExtractorConfig()
+    masks: tuple = ()
+    mask_size: tuple = (6, 11)
+
+    def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
+        frame = jnp.asarray(obs)[None]
+        if self.masks:
+            pts = jnp.stack(
+                [jnp.asarray(fn(params["masks"][str(i)], obs), jnp.float32) for i, fn in enumerate(self.masks)]
+            )
+            frame = ex.mask_objects(frame, pts[None], tuple(self.mask_size), params["background"])
+        return ex.apply_extractor(params["net"], frame, self.config)[0]
+
+
+def positions(perception: Perception, obs: Any, chunk: int = 256) -> np.ndarray:
+    """float32[T, 2] positions of one object over observations ``obs`` [T, ...]:
+    a slice of the state vectors, or the extractor run on the frames (in
+    jitted chunks of ``chunk`` frames, so memory stays bounded)."""
+    if perception.kind == "state":
+        return np.asarray(np.asarray(obs)[:, perception.start:perception.start + 2], np.float32)
+    if perception.kind != "extractor":
+        raise ValueError(f"positions() needs a state or extractor perception, got kind {perception.kind!r}")
+    obs = jnp.asarray(obs)
+    T = obs.shape[0]
+    pad = (-T) % chunk
+    x = jnp.concatenate([obs, jnp.repeat(obs[-1:], pad, axis=0)]) if pad else obs
+    x = x.reshape((-1, chunk) + obs.shape[1:])
+    return np.asarray(_positions_jit(perception, x).reshape(-1, 2)[:T], np.float32)
+
+
+@jax.jit
+def _positions_jit(p: Perception, xs: jax.Array) -> jax.Array:
+    return jax.lax.map(lambda xc: jax.vmap(lambda o: locate(p, o, jnp.int32(0)))(xc), xs)

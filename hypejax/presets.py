@@ -1,0 +1,306 @@
+"""Presets as data: one place per domain for every configuration HyPE runs with.
+
+Each domain has
+
+* a record of the constants its configs share (:class:`Domain`: the Eq. (2)
+  proximity, the random-play hold length, the mask painted over learned
+  objects, the "target did not move" tolerance),
+* the option-set learners per level (``EvaluationConfig`` literals, shared by
+  the loop and the perfect-perception pipeline in ``experiments/``),
+* the full loop config (a ``HyPEConfig`` literal) and a small explicit quick
+  overlay: dotted paths into it (an integer part indexes a tuple) and the
+  values they take in a run of a few minutes.
+
+    from hypejax import presets
+    config = presets.full("breakout")          # or presets.quick("pusher", "pixels")
+
+Measured figures behind the values are in RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from hypejax import discovery as disc
+from hypejax import proposal as prop
+from hypejax.es_policy import ESConfig
+from hypejax.evaluation import EvaluationConfig, PolicyClass
+from hypejax.hierarchy import OptionEnvConfig
+from hypejax.loop import HyPEConfig
+from hypejax.ppo import PPOConfig
+
+__all__ = [
+    "Domain",
+    "BREAKOUT",
+    "PUSHER",
+    "BREAKOUT_PADDLE_OPTIONS",
+    "BREAKOUT_BALL_OPTIONS",
+    "PUSHER_GRIPPER_OPTIONS",
+    "PUSHER_BLOCK_OPTIONS",
+    "PUSHER_REWARD_OPTIONS",
+    "BREAKOUT_LOOP",
+    "BREAKOUT_LOOP_QUICK",
+    "PUSHER_LOOP",
+    "PUSHER_LOOP_QUICK",
+    "overlay",
+    "full",
+    "quick",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """Constants shared by the configs of one domain.
+
+    Attributes:
+        eps_prox: Eq. (2) proximity (px) of an object source: discovery,
+            proposal and the option env of options over an object.
+        eps_prox_state: the same for the perfect-perception pipeline
+            (positions exact to the pixel).
+        hold_mean: mean steps a random action / option is held (the
+            original's: 9 Breakout, 3 Pusher).
+        mask_size: (h, w) px painted over learned objects (Sec. III.A).
+        null_tol: px; a target that moved less after an interaction did not
+            move (object sources' proposal; 0 = keep all).
+    """
+
+    eps_prox: float
+    eps_prox_state: float
+    hold_mean: float
+    mask_size: tuple
+    null_tol: float
+
+
+# The paddle's extractor is exact to a pixel and the ball meets the paddle in
+# the rows right above it: a mask taller than the paddle (2 rows) hides the
+# very bounces the ball's discovery and proposal must see.
+BREAKOUT = Domain(eps_prox=disc.BALL_SEARCH.eps_prox, eps_prox_state=8.0, hold_mean=9.0, mask_size=(3, 9),
+                  null_tol=0.0)
+# The block stops when the gripper stops pushing: that changepoint into rest
+# is no hypothesis (1 px: pushes move it 3 px/step).
+PUSHER = Domain(eps_prox=8.0, eps_prox_state=10.0, hold_mean=3.0, mask_size=(6, 11), null_tol=1.0)
+
+
+# ------------------------------------------------------------ option learners
+BREAKOUT_PADDLE_OPTIONS = EvaluationConfig(
+    learner="ppo",
+    ppo=PPOConfig(num_envs=8, num_steps=32, total_timesteps=4096, lr=3e-3),
+    # Primitive source: no C factor (a held action moves the paddle every
+    # step; C would reward only the first).
+    option_env=OptionEnvConfig(switch_every=10, use_changepoint=False),
+    eps_causal=0.1, eval_envs=8, eval_steps=200, name="paddle",
+)
+# The ball option: CMA-ES over the paddle options, one search per option (the
+# original: population 10, an MLP with 64 hidden units). An episode ends when
+# the ball is lost, so a candidate's fitness is the bounces it makes before its
+# first miss. Policy classes in an Occam order, simplest first: a linear policy
+# on the offset along the paddle's directions of motion (read from the paddle
+# options' hypotheses), then a linear one on the offset and the ball's
+# velocity, then the original MLP on every feature; each on its own budget,
+# the first that passes Eq. (8) is kept. Candidates play one short episode
+# each on their own start states (common random numbers let one spawn decide
+# a whole generation), and bounces are weighted by how centred on the paddle
+# they are: only centred ones clear the wall. rel_scale 1 (the offset in px):
+# a random linear policy's decision boundary then lies within a few px of
+# "ball above the paddle". Paddle options run greedily, as at test time.
+BREAKOUT_BALL_OPTIONS = EvaluationConfig(
+    learner="es",
+    es=ESConfig(population_size=10, num_generations=200, episodes_per_candidate=1, episode_length=200,
+                sigma0=1.0, hidden=0, common_random_numbers=False, max_frames=10_000),
+    es_ladder=(PolicyClass("controlled", 0, 10_000),
+               PolicyClass(("relative", "target_velocity"), 0, 10_000),
+               PolicyClass(None, 64, 40_000)),
+    es_select="mean", es_fitness="margin",
+    option_env=OptionEnvConfig(switch_every=1000, eps_prox=BREAKOUT.eps_prox_state, use_changepoint=True,
+                               rel_scale=1.0, greedy_below=True, end_on_life_loss=True),
+    eps_causal=0.002, eval_envs=4, eval_steps=1000, name="ball",
+)
+PUSHER_GRIPPER_OPTIONS = EvaluationConfig(
+    learner="ppo",
+    ppo=PPOConfig(num_envs=8, num_steps=32, total_timesteps=8192, lr=3e-3),
+    option_env=OptionEnvConfig(switch_every=10, use_changepoint=False),
+    eps_causal=0.1, eval_envs=8, eval_steps=200, name="gripper",
+)
+# Block options: rel_scale 10 px makes the gripper-block offset, which decides
+# where to go, O(1) for the policy. 800k steps: at 400k a head may never see
+# its first push. gamma 0.95: options that push at once compose better under a
+# chooser of block options. An MLP, not Eq. (7)'s mean embedding: the pooled
+# embedding cannot tell the offset row from the position rows when the
+# gripper is next to the block, the moment a push is decided. Gripper (8 px)
+# and block (6 px) centres are 7 px apart when they touch, and the gripper
+# moves 3 px within the step that pushes: eps_prox 10.
+PUSHER_BLOCK_OPTIONS = EvaluationConfig(
+    learner="ppo",
+    ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=800_000, lr=1e-3, ent_coef=0.01, gamma=0.95),
+    option_env=OptionEnvConfig(switch_every=50, eps_prox=PUSHER.eps_prox_state, use_changepoint=False,
+                               rel_scale=10.0),
+    eps_causal=0.02, eval_envs=16, eval_steps=300, embed_dim=256, name="block",
+    network="mlp", mlp_hidden=(128, 128),
+)
+# The reward option (Sec. IV.A): over the block options, rewarded when the
+# extrinsic reward changes by the proposed +1 while the block is near the
+# target. gamma 0.995: a success can be ~100 steps of pushes away.
+PUSHER_REWARD_OPTIONS = EvaluationConfig(
+    learner="ppo",
+    ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=200_000, lr=1e-3, ent_coef=0.01, gamma=0.995),
+    option_env=OptionEnvConfig(switch_every=300, eps_prox=12.0, rel_scale=10.0, reward_source="extrinsic"),
+    eps_causal=0.001, eval_envs=16, eval_steps=600, embed_dim=256, name="reward",
+)
+
+
+# --------------------------------------------------------------- loop presets
+BREAKOUT_LOOP = HyPEConfig(
+    env_name="Breakout",
+    perception="pixels",
+    env_overrides=(("max_steps_in_episode", 20_000),),
+    random_frames=2000,
+    hold_mean=BREAKOUT.hold_mean,
+    record_frames=6000,
+    discovery_primitive=disc.PADDLE_SEARCH,
+    discovery_object=disc.BALL_SEARCH,
+    eps_prox=BREAKOUT.eps_prox,
+    mask_size=BREAKOUT.mask_size,
+    # The ball moves <= 2.3 px a step; an extractor that loses it for a frame
+    # "moves" it 5-20 px.
+    jump_speed_factor=3.0,
+    # Level 2: one ball option, as the paper's. Of the DP-GMM's clusters the
+    # one with the highest lift is kept: a bounce off the paddle (the ball
+    # turns upward only there) rather than a turn at a side wall next to it.
+    proposal=(prop.ProposalConfig(min_count=15),
+              prop.ProposalConfig(min_count=15, rank="lift", max_hypotheses=1)),
+    evaluation=(dataclasses.replace(BREAKOUT_PADDLE_OPTIONS, name="paddle-level"),
+                dataclasses.replace(BREAKOUT_BALL_OPTIONS, name="ball-level",
+                                    option_env=dataclasses.replace(BREAKOUT_BALL_OPTIONS.option_env,
+                                                                   eps_prox=BREAKOUT.eps_prox))),
+    # Blocks per score_steps steps: random play ~1, a tracker 17-29; read from
+    # the causal test's rollouts of each option with a 5% one-sided bound.
+    reward_threshold=10.0,
+    stop_rule="evaluation",
+    score_envs=2,
+    score_greedy=True,
+    score_steps=1000,
+    frame_budget=200_000,
+    max_iterations=6,
+    # A ball extractor that jitters can fail its option's Eq. (8): more data
+    # and a new search usually give a better one.
+    max_retries=2,
+)
+# Ball bounces are rare: the quick run's few thousand frames give ~25 of them,
+# so its n_DPGMM is below the full run's 15. CMA-ES: the same policy classes
+# and causal test on half the search budgets.
+BREAKOUT_LOOP_QUICK = {
+    "env_overrides": (("max_steps_in_episode", 2000),),
+    "random_frames": 1500,
+    "record_frames": 3000,
+    "discovery_primitive.generations": 20, "discovery_primitive.restarts": 0, "discovery_primitive.patience": 8,
+    "discovery_object.generations": 20, "discovery_object.restarts": 0, "discovery_object.patience": 8,
+    "proposal.0.min_count": 8,
+    "proposal.1.min_count": 8,
+    "evaluation.0.eval_envs": 4, "evaluation.0.eval_steps": 100,
+    "evaluation.1.es_ladder": tuple(dataclasses.replace(c, max_frames=c.max_frames // 2)
+                                    for c in BREAKOUT_BALL_OPTIONS.es_ladder),
+    "reward_threshold": 5.0,
+    "score_envs": 4,
+    "score_steps": 400,
+    "frame_budget": 60_000,
+    "max_iterations": 3,
+    "max_retries": 0,
+}
+
+PUSHER_LOOP = HyPEConfig(
+    env_name="Pusher",
+    perception="state",
+    random_frames=2000,
+    hold_mean=PUSHER.hold_mean,
+    record_frames=100_000,
+    discovery_primitive=dataclasses.replace(disc.PADDLE_SEARCH, generations=40),
+    discovery_object=dataclasses.replace(disc.BALL_SEARCH, generations=60),
+    eps_f1_state=(0.3, 0.02),
+    eps_prox=PUSHER.eps_prox,
+    # Level 2 (the block): a push that starts mid-step moves the block 1-2 px;
+    # a 1.5 px tolerance lets those count towards B_k too.
+    proposal=(prop.ProposalConfig(min_count=15), prop.ProposalConfig(min_count=15, eps_floor=1.5)),
+    evaluation=(dataclasses.replace(PUSHER_GRIPPER_OPTIONS, name="level-1"),
+                dataclasses.replace(PUSHER_BLOCK_OPTIONS, name="level-2")),
+    null_tol=PUSHER.null_tol,
+    reward_evaluation=PUSHER_REWARD_OPTIONS,
+    # Success rate: the paper's 90-95%. A single block option held throughout
+    # ("push up") already succeeds in ~60% of episodes.
+    reward_threshold=0.9,
+    score_envs=32,
+    score_steps=300,
+    frame_budget=5_000_000,
+    max_iterations=6,
+)
+# The quick reward stage is shrunk to exercise the stage, not to pass it.
+PUSHER_LOOP_QUICK = {
+    "random_frames": 1000,
+    "record_frames": 2000,
+    "discovery_primitive.generations": 20,
+    "discovery_object.generations": 20,
+    "proposal.0.min_count": 10,
+    "proposal.1.min_count": 10,
+    "evaluation.0.ppo.total_timesteps": 4096, "evaluation.0.eval_envs": 4, "evaluation.0.eval_steps": 100,
+    "evaluation.1.ppo.total_timesteps": 16_384, "evaluation.1.eval_envs": 4, "evaluation.1.eval_steps": 200,
+    "reward_evaluation.ppo.total_timesteps": 8192, "reward_evaluation.ppo.num_envs": 8,
+    "reward_evaluation.ppo.num_steps": 32, "reward_evaluation.eval_envs": 4, "reward_evaluation.eval_steps": 300,
+    "reward_threshold": 0.5,
+    "score_envs": 4,
+    "frame_budget": 80_000,
+    "max_iterations": 3,
+}
+PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels"}
+
+_PRESETS = {"breakout": (BREAKOUT_LOOP, BREAKOUT_LOOP_QUICK), "pusher": (PUSHER_LOOP, PUSHER_LOOP_QUICK)}
+
+
+def overlay(config: Any, changes: Mapping[str, Any]) -> Any:
+    """``config`` (nested frozen dataclasses and tuples) with each dotted path
+    of ``changes`` set to its value; an integer part indexes a tuple. An
+    unknown path raises ``KeyError`` naming it."""
+    for path, value in changes.items():
+        config = _set(config, path.split("."), value, path)
+    return config
+
+
+def _set(obj: Any, parts: list[str], value: Any, path: str) -> Any:
+    if not parts:
+        return value
+    head, rest = parts[0], parts[1:]
+    if isinstance(obj, tuple):
+        if not (head.isdigit() and int(head) < len(obj)):
+            raise KeyError(f"preset path {path!r}: {head!r} is not an index of a tuple of {len(obj)}")
+        i = int(head)
+        return obj[:i] + (_set(obj[i], rest, value, path),) + obj[i + 1:]
+    if not (dataclasses.is_dataclass(obj) and head in {f.name for f in dataclasses.fields(obj)}):
+        raise KeyError(f"preset path {path!r}: {type(obj).__name__} has no field {head!r}")
+    return dataclasses.replace(obj, **{head: _set(getattr(obj, head), rest, value, path)})
+
+
+def full(env: str = "breakout", perception: str | None = None) -> HyPEConfig:
+    """The loop config for ``env`` ("breakout" or "pusher") with budgets in the
+    paper's range; ``perception`` "pixels" or "state" (Breakout: pixels only;
+    the pusher: state by default)."""
+    return _preset(env, perception, quick=False)
+
+
+def quick(env: str = "breakout", perception: str | None = None) -> HyPEConfig:
+    """:func:`full` with the quick overlay: a few minutes on a 2-core CPU."""
+    return _preset(env, perception, quick=True)
+
+
+def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
+    key = str(env).lower()
+    if key not in _PRESETS:
+        raise ValueError(f"no preset for env {env!r}; expected one of {sorted(_PRESETS)}")
+    config, quick_overlay = _PRESETS[key]
+    if key == "breakout" and perception not in (None, "pixels"):
+        raise ValueError("Breakout runs from pixels only")
+    if key == "pusher" and perception not in (None, "state", "pixels"):
+        raise ValueError(f"the pusher runs from 'state' or 'pixels', got {perception!r}")
+    if quick:
+        config = overlay(config, quick_overlay)
+    if key == "pusher" and perception == "pixels":
+        config = overlay(config, PUSHER_PIXELS)
+    return config

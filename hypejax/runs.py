@@ -1,0 +1,130 @@
+"""A run directory: the decision log, progress lines and per-stage checkpoints.
+
+    run_dir/metrics.jsonl      one JSON object per decision (``{"stage", "event", ...}``)
+    run_dir/stages/NN_name/    the state after stage NN (:func:`hypejax.checkpoint.save_tree`)
+    run_dir/hierarchy/         the last state of a call (what :func:`hypejax.loop.load_hierarchy` reads)
+
+Every stage folder is written atomically and carries its index, the config
+hash, the env and the key in its (self-hashed) manifest; :meth:`RunDir.latest`
+resumes from the last *complete* stage by that index, reports torn or edited
+folders instead of failing on them, and refuses a checkpoint of another run.
+Names read back from a checkpoint are confined to the run directory.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from hypejax import checkpoint
+
+__all__ = ["RunDir", "LOG_NAME", "to_json"]
+
+LOG_NAME = "metrics.jsonl"
+RUN_KEYS = ("config_hash", "env", "key")
+
+
+def to_json(o: Any) -> Any:
+    """``json.dumps`` default for numpy / JAX values (others as ``str``)."""
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, (np.ndarray, jax.Array)):
+        return np.asarray(o).tolist()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return str(o)
+
+
+class RunDir:
+    """The log, progress and checkpoints of one run (``path`` None: in memory only).
+
+    ``meta``: the run's identity (``config_hash``, ``env``, ``key``), written
+    into every checkpoint and required of every checkpoint read back.
+    ``progress_fn(stage, line)`` receives every progress line; ``verbose``
+    also prints it as ``[hype NN] line``.
+    """
+
+    def __init__(self, path: str | Path | None, meta: dict, verbose: bool = True,
+                 progress_fn: Callable[[int, str], None] | None = None):
+        self.path = None if path is None else Path(path)
+        self.meta, self.verbose, self.progress_fn = dict(meta), verbose, progress_fn
+        self.log: list[dict] = []
+        if self.path is not None:
+            self.path.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def stages(self) -> Path:
+        return self.path / "stages"
+
+    def emit(self, stage: int, events: list) -> None:
+        """Log ``(event, fields)`` entries, show ``(None, text)`` ones."""
+        for event, fields in events:
+            if event is None:
+                if self.verbose:
+                    print(f"[hype {stage:02d}] {fields}", flush=True)
+                if self.progress_fn is not None:
+                    self.progress_fn(stage, fields)
+                continue
+            rec = json.loads(json.dumps({"stage": stage, "event": event, **fields}, default=to_json))
+            self.log.append(rec)
+            if self.path is not None:
+                with open(self.path / LOG_NAME, "a") as f:
+                    f.write(json.dumps(rec, sort_keys=True) + "\n")
+
+    def say(self, stage: int, text: str) -> None:
+        self.emit(stage, [(None, text)])
+
+    def clear(self) -> None:
+        """Forget an earlier run in this directory (a fresh start)."""
+        if self.path is not None:
+            shutil.rmtree(self.stages, ignore_errors=True)
+            (self.path / LOG_NAME).unlink(missing_ok=True)
+        self.log = []
+
+    def save(self, name: str, index: int, tree: Any) -> None:
+        """The checkpoint of stage ``index`` as ``stages/name`` (atomic)."""
+        if self.path is not None:
+            meta = dict(self.meta, stage_index=int(index), stage_name=name, log_lines=len(self.log))
+            checkpoint.save_tree(checkpoint.confine(self.stages, name), tree, meta)
+
+    def save_final(self, index: int, tree: Any) -> None:
+        if self.path is not None:
+            meta = dict(self.meta, stage_index=int(index), stage_name="final", log_lines=len(self.log))
+            checkpoint.save_tree(self.path / "hierarchy", tree, meta)
+
+    def load(self, name: str) -> Any:
+        """The tree of ``stages/name`` (a name read from a checkpoint: confined)."""
+        tree, _ = checkpoint.load_tree(checkpoint.confine(self.stages, name),
+                                       expect_metadata={k: self.meta[k] for k in RUN_KEYS})
+        return tree
+
+    def latest(self) -> tuple[Any, str, dict] | None:
+        """``(tree, name, metadata)`` of the last complete stage (None: none).
+        Torn or edited stage folders are reported and skipped; the log is cut
+        back to where that stage left it."""
+        complete, torn = checkpoint.scan(self.stages)
+        for path, why in torn:
+            self.say(0, f"ignoring the incomplete stage checkpoint {path.name}: {why}")
+        if not complete:
+            return None
+        _, last = complete[-1]
+        tree, meta = checkpoint.load_tree(last, expect_metadata={k: self.meta[k] for k in RUN_KEYS})
+        n = meta.get("log_lines")
+        if not (isinstance(n, int) and n >= 0):
+            raise checkpoint.CheckpointError(f"checkpoint {last} records no log length; delete it to resume from "
+                                             "the stage before, or start the run again")
+        log = self.path / LOG_NAME
+        lines = log.read_text().splitlines()[:n] if log.exists() else []
+        if len(lines) < n:
+            self.say(0, f"{log} holds {len(lines)} of the {n} decisions before stage {last.name}; "
+                        "continuing with those")
+        log.write_text("".join(line + "\n" for line in lines))
+        self.log = [json.loads(line) for line in lines]
+        return tree, last.name, meta

@@ -1,0 +1,453 @@
+"""The stages of the HyPE loop (paper Alg. 1, Secs. III.A-D, IV.A) and the state they pass on.
+
+Every stage is a pure function ``stage(ctx, state, key) -> (state, events)``
+of a typed, frozen :class:`LoopState`: it reads the env and config from
+:class:`Context`, returns the next state and the decisions it took
+(:class:`Events`: log records and progress lines). Which stage runs when is
+Algorithm 1, :func:`hypejax.loop.next_stage`; budgets, checkpoints and the log
+are :func:`hypejax.loop.run`'s.
+
+* :func:`random_data`: D from random primitive actions (Alg. 1).
+* :func:`discover`: a new object whose motion changes near the source (Eq. 4):
+  the CMA-ES search of a CNN from pixels, or the state slices' own test.
+* :func:`propose`: hypotheses of what the source does to it (Eq. 5).
+* :func:`evaluate`: an option per hypothesis (Eq. 6) and the causal test (Eq. 8);
+  a confirmed set joins H; the extrinsic stop rule decides whether to go on.
+* :func:`propose_reward`: the reward object (Sec. IV.A).
+* :func:`record_data`: more of D, played with the new options.
+
+Ground truth is never read: data come from :func:`hypejax.rollouts.record`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.core import Environment
+from hypejax import checkpoint
+from hypejax import discovery as disc
+from hypejax import evaluation as ev
+from hypejax import hierarchy as hi
+from hypejax import interactions as ia
+from hypejax import perception as pe
+from hypejax import proposal as prop
+from hypejax import rollouts
+
+__all__ = ["LoopState", "LearnedObject", "Candidate", "Level", "Context", "Events", "Stage", "random_data",
+           "record_data", "discover", "propose", "propose_reward", "evaluate", "finish", "reward_lower_bound"]
+
+
+@checkpoint.register
+@dataclasses.dataclass(frozen=True)
+class LearnedObject:
+    """An object of H: its name, the source it was discovered from, the level
+    whose options control it, the discovery F1 and its perception."""
+
+    name: str
+    source: str
+    level: int
+    f1: float
+    perception: pe.Perception
+
+
+@checkpoint.register
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """The target being decided on: ``kind`` "object" (discovered from
+    ``source``) or "reward" (the reward object: bring ``source`` to
+    ``partner``); ``hypotheses`` None until proposed."""
+
+    kind: str
+    source: str
+    name: str
+    f1: float
+    perception: pe.Perception
+    partner: str = ""
+    hypotheses: prop.Hypotheses | None = None
+
+
+@checkpoint.register
+@dataclasses.dataclass(frozen=True)
+class Level:
+    """What a level of H is about: its option set moves ``target`` (a reward
+    level: brings ``source`` to ``target``)."""
+
+    name: str
+    source: str
+    target: str
+    kind: str = "object"
+
+
+@checkpoint.register
+@dataclasses.dataclass(frozen=True)
+class LoopState:
+    """Everything the loop knows between stages (checkpointed after each).
+
+    ``data`` holds D's chunks (each stored once, in the stage that recorded
+    it; ``data_stages`` names those stages); ``source`` indexes the BFS order
+    of sources; ``needs_data``: record with the current H before the next
+    discovery; ``stage``: the index of the next stage; ``ledger``: frames per
+    stage name; ``curve``: ``(frames, best extrinsic score)`` pairs;
+    ``reward_data``: len(data) when the reward object was last tried."""
+
+    hierarchy: hi.Hierarchy
+    objects: tuple = ()
+    levels: tuple = ()
+    data: tuple = ()
+    data_stages: tuple = ()
+    candidate: Candidate | None = None
+    source: int = 0
+    needs_data: bool = False
+    stage: int = 0
+    ledger: tuple = ()
+    stages: tuple = ()
+    curve: tuple = ()
+    iterations: int = 0
+    retries: int = 0
+    reward_data: int = -1
+    finished: bool = False
+    success: bool = False
+    reason: str = ""
+
+    @property
+    def frames(self) -> int:
+        return int(sum(f for _, f in self.ledger))
+
+    def charge(self, name: str, frames: int) -> "LoopState":
+        d = dict(self.ledger)
+        d[name] = int(d.get(name, 0)) + int(frames)
+        return dataclasses.replace(self, ledger=tuple(d.items()))
+
+    def sources(self) -> list[tuple[str, pe.Perception]]:
+        """BFS order: the primitive actions, then objects in learning order."""
+        return [("actions", pe.primitive_actions())] + [(o.name, o.perception) for o in self.objects]
+
+
+@dataclasses.dataclass(frozen=True)
+class Context:
+    """What every stage reads and none changes: the env, its params, the config."""
+
+    env: Environment
+    env_params: Any
+    config: Any  # hypejax.loop.HyPEConfig
+
+
+class Events(list):
+    """A stage's decisions, in order: ``(event, fields)`` logged to
+    ``metrics.jsonl``, ``(None, text)`` progress lines."""
+
+    def log(self, event: str, **fields: Any) -> None:
+        self.append((event, fields))
+
+    def say(self, text: str) -> None:
+        self.append((None, text))
+
+
+Stage = Callable[[Context, LoopState, jax.Array], "tuple[LoopState, Events]"]
+
+
+def random_data(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
+    """D from random primitive actions, and the random policy's score."""
+    cfg, out = ctx.config, Events()
+    k_data, k_score = jax.random.split(key)
+    data = rollouts.record(ctx.env, ctx.env_params, k_data, cfg.random_frames, s.hierarchy, cfg.hold_mean)
+    s = dataclasses.replace(s, data=s.data + (data,)).charge("random_data", cfg.random_frames)
+    if cfg.stop_rule == "evaluation":
+        sc, frames = np.asarray([float(data.reward.sum()) / cfg.random_frames * cfg.score_steps]), 0
+    else:
+        sc = rollouts.score_options(ctx.env, ctx.env_params, k_score, s.hierarchy, cfg.score_envs,
+                                    cfg.score_steps, random_policy=True)
+        frames = cfg.score_envs * cfg.score_steps
+        s = s.charge("score", frames)
+    s = dataclasses.replace(s, curve=s.curve + ((s.frames, float(sc.mean())),), source=0)
+    out.log("random_data", frames=cfg.random_frames, hold_mean=cfg.hold_mean, reward_sum=float(data.reward.sum()),
+            episodes=int(data.done.sum()), random_score=float(sc.mean()), score_frames=frames)
+    unit = "per episode" if cfg.stop_rule == "score" else f"per {cfg.score_steps} steps"
+    out.say(f"random data: {cfg.random_frames} frames, random score {sc.mean():.3f} {unit}")
+    return s, out
+
+
+def record_data(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
+    """More of D, played with random top options of H; discovery restarts
+    from the primitive actions (Alg. 1, Sec. III.D)."""
+    cfg, out = ctx.config, Events()
+    data = rollouts.record(ctx.env, ctx.env_params, key, cfg.record_frames, s.hierarchy, cfg.hold_mean)
+    s = dataclasses.replace(s, data=s.data + (data,), source=0, needs_data=False).charge("record", cfg.record_frames)
+    out.log("record", frames=cfg.record_frames, level=s.hierarchy.depth, reward_sum=float(data.reward.sum()),
+            total_data=int(sum(len(c) for c in s.data)))
+    out.say(f"recorded {cfg.record_frames} frames with the level-{s.hierarchy.depth} options")
+    return s, out
+
+
+def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
+    """Sec. III.A: a new object whose motion changes near the current source (Eq. 4)."""
+    cfg, out, t0 = ctx.config, Events(), time.perf_counter()
+    src_name, src_p = s.sources()[s.source]
+    data = rollouts.concatenate(s.data)
+    res = (_discover_state if cfg.perception == "state" else _discover_pixels)(cfg, s, src_p, data, key)
+    found, f1, eps, name = res["found"], res["f1"], res["eps_f1"], res["name"]
+    out.log("discovery", source=src_name, masked=[o.name for o in s.objects], f1=f1, eps_f1=eps, found=found,
+            target=name, wall_s=round(time.perf_counter() - t0, 2), **res["extra"])
+    out.say(f"discovery from {src_name}: F1 {f1:.3f} vs eps_F1 {eps:.3f} -> "
+            + (f"new object {name}" if found else "no new object (Eq. 4)"))
+    if found:
+        return dataclasses.replace(s, candidate=Candidate("object", src_name, name, f1, res["perception"])), out
+    out.log("abandon", source=src_name, why=f"F1 {f1:.3f} <= eps_F1 {eps:.3f} (Eq. 4)")
+    return _next_source(ctx, s, out, "discovery failed")
+
+
+def _discover_state(cfg, s, src_p, data, key) -> dict:
+    """Perfect perception: the Eq. (4) test over the state slices not yet learned."""
+    valid = rollouts.valid_steps(data.done)
+    taken = {o.perception.start for o in s.objects} | ({src_p.start} if src_p.kind == "state" else set())
+    eps = cfg.eps_f1_state[0 if src_p.abstract else 1]
+    best = {"found": False, "f1": 0.0, "eps_f1": eps, "name": "", "extra": {"candidates": {}}}
+    for start in _state_slices(s):
+        if start not in taken:
+            c, e = _masks(cfg, src_p, data, pe.positions(pe.state_slice(start), data.obs), valid)
+            f1 = float(ia.f1_score(jnp.asarray(c), jnp.asarray(e), 0, jnp.asarray(valid)))
+            best["extra"]["candidates"][f"s{start}"] = round(f1, 4)
+            if f1 > best["f1"]:
+                best.update(f1=f1, name=f"s{start}", perception=pe.state_slice(start))
+    best["found"] = best["f1"] > eps
+    return best
+
+
+def _discover_pixels(cfg, s, src_p, data, key) -> dict:
+    """The CMA-ES search of a CNN (Eqs. 1, 4), the learned objects masked."""
+    dconf = cfg.discovery_primitive if src_p.abstract else cfg.discovery_object
+    source = jnp.asarray(data.actions) if src_p.abstract else jnp.asarray(pe.positions(src_p, data.obs))
+    res, p = disc.discover_masked(data.obs, source, dconf, key, tuple(o.perception for o in s.objects),
+                                  done=jnp.asarray(data.done), mask_size=cfg.mask_size)
+    return {"found": bool(res.found), "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": f"obj{len(s.objects) + 1}",
+            "perception": p, "extra": {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}}
+
+
+def _state_slices(s: LoopState) -> list[int]:
+    return list(range(0, int(np.shape(s.data[0].obs)[1]) - 1, 2))
+
+
+def _masks(cfg, src_p, data, tar, valid):
+    if src_p.abstract:
+        return ia.changes_and_eligible(tar, valid, cfg.direction_threshold, actions=data.actions)
+    return ia.changes_and_eligible(tar, valid, cfg.direction_threshold, source=pe.positions(src_p, data.obs),
+                                   eps_prox=cfg.eps_prox)
+
+
+def propose(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
+    """Sec. III.B: hypotheses (Eq. 5) of what the source does to the candidate."""
+    cfg, out, cand = ctx.config, Events(), s.candidate
+    src_name, src_p = s.sources()[s.source]
+    data = rollouts.concatenate(s.data)
+    valid = rollouts.valid_steps(data.done)
+    tar = pe.positions(cand.perception, data.obs)
+    c, e = _masks(cfg, src_p, data, tar, valid)
+    jump_max = (cfg.discovery_primitive if src_p.abstract else cfg.discovery_object).jump_max
+    motion, step = ia.motion_mask(tar, valid, jump_max, cfg.jump_speed_factor)
+    e = e & motion
+    if cfg.null_tol > 0 and not src_p.abstract:
+        e = e & (step >= cfg.null_tol)
+    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+    hyps = prop.propose(None, tar, c, e, cfg.proposal_for(s.hierarchy.depth + 1), seed, valid=motion)
+    if cfg.null_tol > 0 and not src_p.abstract and hyps.num:
+        hyps = prop.drop_null(hyps, cfg.null_tol)
+    out.log("proposal", source=src_name, target=cand.name, num=hyps.num, means=np.asarray(hyps.means).round(3).tolist(),
+            eps=np.asarray(hyps.eps).round(3).tolist(), counts=np.asarray(hyps.counts).tolist(), reason=hyps.reason,
+            diagnostics=dict(hyps.diagnostics))
+    out.say(f"proposal {src_name} -> {cand.name}: {hyps.num} hypotheses "
+            + (str(np.asarray(hyps.means).round(2).tolist()) if hyps.num else f"({hyps.reason})"))
+    if hyps.num:
+        return dataclasses.replace(s, candidate=dataclasses.replace(cand, hypotheses=hyps)), out
+    out.log("abandon", source=src_name, target=cand.name, why=f"no hypotheses: {hyps.reason}")
+    return _next_source(ctx, s, out, "no hypotheses")
+
+
+def propose_reward(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
+    """Sec. IV.A: is the proximity of the newest object to another object
+    correlated with changepoints of the extrinsic reward? Of the pairs with a
+    hypothesis the one with the highest F1 (Eq. 3) is the reward candidate:
+    an object near the newest one all the time (the gripper pushing the
+    block) is proximate at reward changes too, but not what they are about."""
+    cfg, out = ctx.config, Events()
+    data = rollouts.concatenate(s.data)
+    s = dataclasses.replace(s, reward_data=len(s.data))
+    newest = s.objects[-1]
+    a = pe.positions(newest.perception, data.obs)
+    best = None
+    for name, p in _reward_partners(ctx, s):
+        h = prop.propose_reward(a, pe.positions(p, data.obs), data.reward, cfg.reward_proposal, data.done)
+        diag = dict(h.diagnostics)
+        out.log("reward_proposal", source=newest.name, target=name, num=h.num,
+                means=np.asarray(h.means).round(3).tolist(), reason=h.reason, diagnostics=diag)
+        out.say(f"reward proposal {newest.name} near {name}: {h.num} hypotheses "
+                + (str(np.asarray(h.means).round(2).tolist()) if h.num else f"({h.reason})"))
+        if h.num and (best is None or diag["f1"] > best[2]):
+            best = (name, p, diag["f1"], h)
+    if best is None:
+        out.log("abandon", source=newest.name, target="reward",
+                why="no object's proximity is correlated with reward changepoints")
+        return _sources_exhausted(ctx, s, out, "no reward hypothesis")
+    name, p, f1, h = best
+    return dataclasses.replace(s, candidate=Candidate("reward", newest.name, "reward", float(f1), p, name, h)), out
+
+
+def _reward_partners(ctx: Context, s: LoopState) -> list[tuple[str, pe.Perception]]:
+    """Objects the newest may be brought to. Perfect perception: every other
+    slice of the state (a resting object, e.g. the pusher's target, is never
+    discovered by motion); pixels: the other learned objects."""
+    if ctx.config.perception == "state":
+        return [(f"s{i}", pe.state_slice(i)) for i in _state_slices(s) if i != s.objects[-1].perception.start]
+    return [(o.name, o.perception) for o in s.objects[:-1]]
+
+
+def _wants_reward_stage(ctx: Context, s: LoopState) -> bool:
+    """The reward object is tried once per D, when discovery found no new
+    physical object and the newest object has a partner; never on top of a
+    reward level."""
+    return (ctx.config.reward_evaluation is not None and bool(s.objects)
+            and not (s.levels and s.levels[-1].kind == "reward")
+            and s.reward_data != len(s.data) and len(_reward_partners(ctx, s)) > 0)
+
+
+def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
+    """Sec. III.C: learn an option set over the source's controller, one option
+    per hypothesis (Eq. 6), and test it against random options (Eq. 8)."""
+    cfg, out, t0, cand = ctx.config, Events(), time.perf_counter(), s.candidate
+    reward = cand.kind == "reward"
+    name = "evaluate_reward" if reward else f"evaluate_{cand.name}"
+    if reward:
+        sub, src_p, econf = s.hierarchy, s.objects[-1].perception, cfg.reward_evaluation
+    else:
+        src_p = s.sources()[s.source][1]
+        sub = _controller(ctx, s, cand.source)
+        why = None
+        if sub is None:
+            why = f"no option set controls {cand.source}, so its options cannot be actions"
+        elif sub.depth != s.hierarchy.depth:
+            # The hierarchy is a chain: such a set could not be added even if confirmed.
+            why = (f"the hierarchy is a chain of depth {s.hierarchy.depth}: an option set over {cand.source} "
+                   f"(level {sub.depth + 1}) cannot join it; not evaluated")
+        if why is not None:
+            out.log("abandon", source=cand.source, target=cand.name, why=why)
+            return _next_source(ctx, s, out, "source not controlled" if sub is None else "not addable to the chain")
+        econf = cfg.evaluation_for(sub.depth + 1)
+    level = sub.depth + 1
+    s = dataclasses.replace(s, iterations=s.iterations + 1)
+    res = ev.learn_option_set(key, ctx.env, ctx.env_params, sub, src_p, cand.perception, cand.hypotheses, econf)
+    frames, causal = int(res.frames), res.causal
+    confirmed = bool(np.asarray(causal.confirmed))
+    s = s.charge(name, frames)
+    target = {"target": "reward", "partner": cand.partner} if reward else {"target": cand.name}
+    out.log("evaluation", source=cand.source, **target, level=level, frames=frames,
+            learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
+            diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(), confirmed=confirmed,
+            **({} if reward else {"policy_classes": [dict(r) for r in res.ladder]}),
+            wall_s=round(time.perf_counter() - t0, 2))
+    near = f" (near {cand.partner})" if reward else ""
+    out.say(f"evaluation {cand.source} -> {target['target']}{near}: diff "
+            f"{np.asarray(causal.diff).round(4 if reward else 3).tolist()} -> "
+            f"{'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")
+    if not confirmed:
+        out.log("abandon", source=cand.source, target=target["target"], why="causal test failed (Eq. 8)")
+        if reward:
+            s = dataclasses.replace(s, candidate=None)
+            s, out = _sources_exhausted(ctx, s, out, "reward option set failed the causal test")
+        else:
+            s, out = _next_source(ctx, s, out, "causal test failed")
+    else:
+        if not reward:
+            s = dataclasses.replace(s, objects=s.objects + (
+                LearnedObject(cand.name, cand.source, level, cand.f1, cand.perception),))
+        lvl = Level(cand.name, cand.source, cand.partner if reward else cand.name, cand.kind)
+        s = _add_level(ctx, s, out, res, lvl, key)
+    if not s.finished and s.iterations >= cfg.max_iterations:
+        s = finish(s, out, f"iteration limit ({cfg.max_iterations} evaluations) reached")
+    return s, out
+
+
+def _controller(ctx: Context, s: LoopState, src_name: str) -> hi.Hierarchy | None:
+    """The levels an option set over ``src_name`` acts through: every level up
+    to the one that controls the source (None: no level controls it)."""
+    if src_name == "actions":
+        return hi.hierarchy(ctx.env.num_actions)
+    for i, lvl in enumerate(s.levels):
+        if lvl.target == src_name:
+            return hi.hierarchy(ctx.env.num_actions, tuple(s.hierarchy.levels[: i + 1]))
+    return None
+
+
+def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, key: jax.Array) -> LoopState:
+    """Put the confirmed option set on top of H and decide (``stop_rule``):
+    stop on high extrinsic reward, else record data with the new options."""
+    cfg = ctx.config
+    oset = dataclasses.replace(res.option_set, name=lvl.name)
+    s = dataclasses.replace(s, hierarchy=s.hierarchy.add(oset), levels=s.levels + (lvl,), candidate=None)
+    if cfg.stop_rule == "evaluation":
+        keep = np.asarray(res.causal.passed)
+        ext, steps = np.asarray(res.extrinsic_learned)[keep], np.asarray(res.steps_learned)[keep]
+        sc = ext / np.maximum(steps, 1.0) * cfg.score_steps
+        bound = reward_lower_bound(ext, steps, cfg.stop_z) * cfg.score_steps
+        score_frames = 0
+    else:
+        sc = rollouts.score_options(ctx.env, ctx.env_params, jax.random.fold_in(key, 1), s.hierarchy,
+                                    cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
+        bound, score_frames = sc, s.hierarchy.num_top * cfg.score_envs * cfg.score_steps
+        s = s.charge("score", score_frames)
+    best, best_bound = float(sc.max()), float(np.max(bound))
+    s = dataclasses.replace(s, curve=s.curve + ((s.frames, best),))
+    level = s.hierarchy.depth
+    out.log("added", object=lvl.name, kind=lvl.kind, level=level, num_options=oset.num_options,
+            extrinsic_per_option=sc.round(4).tolist(), best=best, threshold=cfg.reward_threshold,
+            score_frames=score_frames, stop_rule=cfg.stop_rule, lower_bound_per_option=np.asarray(bound).round(4).tolist())
+    out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
+            f"{sc.round(2).tolist()} (lower bound {np.asarray(bound).round(2).tolist()}) vs threshold {cfg.reward_threshold}")
+    if best_bound >= cfg.reward_threshold:
+        what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
+        return finish(s, out, f"option of {lvl.name} {what} {best_bound:.3f} >= {cfg.reward_threshold}", True)
+    return dataclasses.replace(s, needs_data=True)
+
+
+def _next_source(ctx: Context, s: LoopState, out: Events, why: str) -> tuple[LoopState, Events]:
+    """Decided on the candidate: move on to the next source in BFS order; after
+    the last, the reward object (physical objects first: Sec. III.D) or a retry."""
+    s = dataclasses.replace(s, source=s.source + 1, candidate=None)
+    if s.source < len(s.sources()) or _wants_reward_stage(ctx, s):
+        return s, out
+    return _sources_exhausted(ctx, s, out, why)
+
+
+def _sources_exhausted(ctx: Context, s: LoopState, out: Events, why: str) -> tuple[LoopState, Events]:
+    """Every source tried since the last addition without a new object: more
+    data can turn a failed discovery or hypothesis around, so record with the
+    current options and go round again (``max_retries`` times), or stop."""
+    cfg = ctx.config
+    out.log("sources_exhausted", why=why, objects=[o.name for o in s.objects], retries=s.retries,
+            max_retries=cfg.max_retries)
+    if s.retries < cfg.max_retries:
+        out.say(f"every source tried without a new object: recording more data (retry {s.retries + 1} of "
+                f"{cfg.max_retries})")
+        return dataclasses.replace(s, retries=s.retries + 1, needs_data=True), out
+    return finish(s, out, "no source yields a new confirmed object (all sources tried after the last addition)"), out
+
+
+def finish(s: LoopState, out: Events, reason: str, success: bool = False) -> LoopState:
+    out.log("finished", reason=reason, success=success, frames=s.frames)
+    out.say(f"finished: {reason} ({s.frames} frames)")
+    return dataclasses.replace(s, finished=True, reason=reason, success=success)
+
+
+def reward_lower_bound(total: Any, steps: Any, z: float) -> np.ndarray:
+    """One-sided lower confidence bound on a reward rate per step, treating
+    the summed reward as a Poisson count: ``max(n - z sqrt(n), 0) / steps``
+    (float64[K] for ``total`` and ``steps`` float[K]; 0 where no step was
+    seen). With z = 1.645 a true rate at the bound is overestimated in ~5% of
+    draws (normal approximation; conservative for counts above ~10)."""
+    n = np.maximum(np.asarray(total, np.float64), 0.0)
+    steps = np.asarray(steps, np.float64)
+    return np.where(steps > 0, np.maximum(n - z * np.sqrt(n), 0.0) / np.maximum(steps, 1.0), 0.0)
