@@ -120,12 +120,12 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str) -> 
     plt.close(fig)
 
 
-def write_objects_picture(roll: dict, result: loop.HyPEResult, path: Path, num: int = 8) -> None:
+def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, path: Path, num: int = 8) -> None:
     """Discovered objects (learned extractors, or state slices) marked on
-    ``num`` frames of a rollout (:func:`hypejax.rollouts.play`'s dict)."""
-    every = max(1, len(roll["frames"]) // num)
-    frames = roll["frames"][::every][:num]
-    obs = roll["obs"][::every][:num]
+    ``num`` frames of a recording with rendered frames (:func:`hypejax.rollouts.play`)."""
+    every = max(1, len(roll.rendered) // num)
+    frames = roll.rendered[::every][:num]
+    obs = roll.obs[::every][:num]
     pts = []
     for o in result.objects:
         p = o["perception"]
@@ -208,7 +208,7 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     else:
         test_score = float(rollouts.score_options(env, env_params, k_test, h, test_games, test_steps, random_policy=True)[0])
     roll = rollouts.play(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
-    viz.frames_to_gif(roll["frames"], out / "policy.gif")
+    viz.frames_to_gif(roll.rendered, out / "policy.gif")
     write_objects_picture(roll, result, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric)
     grading = grade_extractors(config.env_name, config.env_overrides, result, k_grade, 500)

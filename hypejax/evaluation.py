@@ -617,7 +617,7 @@ def learn_option_set(
     if not isinstance(hierarchy, Hierarchy):
         raise TypeError(f"hierarchy must be a Hierarchy, got {type(hierarchy).__name__}")
     if not isinstance(source, Perception) or not isinstance(target, Perception):
-        raise TypeError("source and target must be hypejax.hierarchy.Perception objects")
+        raise TypeError("source and target must be hypejax.perception.Perception objects")
     if hypotheses.num == 0:
         reason = hypotheses.reason or "no hypotheses were proposed"
         return _empty_result(config.name, f"option set {config.name!r}: nothing to learn: {reason}")

@@ -195,22 +195,26 @@ def config_hash(config: HyPEConfig) -> str:
 
 # ------------------------------------------------------------ Algorithm 1
 def next_stage(state: LoopState) -> tuple[str, Stage] | None:
-    """Algorithm 1's control flow: the name and function of the stage that
-    runs next, None when the loop has finished."""
+    """Algorithm 1: the name and function of the stage that runs next, read
+    from the state alone (so a resumed run goes on where it stopped); None
+    once the loop has finished (high reward, budget, or nothing new)."""
     if state.finished:
         return None
-    if not state.data:
+    if not state.data:                      # D <- random play
         return "random", random_data
-    if state.needs_data:
+    if state.needs_data:                    # H grew, or every source failed: more of D
         return "record", record_data
     c = state.candidate
     if c is None:
-        sources = state.sources()
-        if state.source < len(sources):
+        sources = state.sources()           # primitive actions, then objects (BFS)
+        if state.source < len(sources):     # a target whose motion changes near it?
             return f"discover_{sources[state.source][0]}", discover
-        return "propose_reward", propose_reward
-    if c.hypotheses is None:
+        # Past the last source only when the reward object is wanted (else the
+        # stage that got there asked for more data or finished the loop).
+        return "propose_reward", propose_reward   # the reward object (Sec. IV.A)
+    if c.hypotheses is None:                # what does the source do to it?
         return f"propose_{c.name}", propose
+    # options for the hypotheses; the causal test; add to H
     return ("evaluate_reward" if c.kind == "reward" else f"evaluate_{c.name}"), evaluate
 
 

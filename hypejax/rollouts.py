@@ -9,8 +9,11 @@ Every env frame HyPE learns from or scores with is produced here, by a jitted
   option, so every hold boundary is a change of option.
 * :func:`score_options`: extrinsic return per episode of holding each top
   option (or of uniformly random primitives).
-* :func:`play`: one option held for a rollout, with rendered frames (GIFs,
+* :func:`play`: one option held for a recording with rendered frames (GIFs,
   pictures of the objects).
+
+:func:`record` and :func:`play` are policies (:class:`RandomHolds`,
+:class:`HoldOption`) of the one recorder, :func:`scan`.
 
 Ground truth (``env.true_positions``) is read only when asked for (``truth``:
 tests and evaluation, :mod:`hypejax.data`); the HyPE loop never asks.
@@ -31,7 +34,7 @@ from envs.core import Environment
 from hypejax import checkpoint
 from hypejax import hierarchy as hi
 
-__all__ = ["Dataset", "hold_length", "record", "scan", "RandomHolds", "concatenate", "valid_steps", "score_options", "episodes", "play", "HOLD_DISTS"]
+__all__ = ["Dataset", "hold_length", "record", "scan", "RandomHolds", "concatenate", "valid_steps", "score_options", "episodes", "play", "HoldOption", "HOLD_DISTS"]
 
 HOLD_DISTS = ("geometric", "uniform")
 
@@ -55,6 +58,7 @@ class Dataset:
         true_pos: None, or (``truth=True``) a dict name -> float32[T, 2] of
             ground-truth (row, col) centres from ``env.true_positions``.
             TESTS AND EVALUATION ONLY: the HyPE pipeline never asks for it.
+        rendered: None, or (``render=True``) the env's rendered frames [T, H, W].
     """
 
     obs: Any
@@ -64,6 +68,7 @@ class Dataset:
     life_lost: Any
     reward: Any
     true_pos: Any = None
+    rendered: Any = None
 
     def __len__(self) -> int:
         return int(np.shape(self.actions)[0])
@@ -140,7 +145,7 @@ def record(
 
 
 def scan(env: Environment, env_params: Any, key: jax.Array, num_frames: int, policy: Any, policy_params: Any,
-         truth: bool = False) -> Dataset:
+         truth: bool = False, render: bool = False) -> Dataset:
     """The recorder: one jitted ``lax.scan`` of ``num_frames`` env steps.
 
     ``policy`` (hashable, static) has ``init(params, obs) -> carry``,
@@ -148,15 +153,16 @@ def scan(env: Environment, env_params: Any, key: jax.Array, num_frames: int, pol
     four PRNG keys of this step) and ``reset(params, obs, carry) -> carry``
     (applied after an episode ends); ``policy_params`` is its pytree (e.g. the
     hierarchy). Each step's key splits into five: four for ``act``, one for
-    ``env.step``. Returns a numpy :class:`Dataset`."""
+    ``env.step``. ``truth`` / ``render`` also record ``env.true_positions`` /
+    ``env.render`` of the state before each step. Returns a numpy :class:`Dataset`."""
     if not isinstance(num_frames, (int, np.integer)) or isinstance(num_frames, bool) or num_frames < 1:
         raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
-    out = _scan_jit(env, env_params, key, int(num_frames), policy, policy_params, bool(truth))
+    out = _scan_jit(env, env_params, key, int(num_frames), policy, policy_params, bool(truth), bool(render))
     return jax.tree.map(np.asarray, out)
 
 
-@partial(jax.jit, static_argnames=("env", "num_frames", "policy", "truth"))
-def _scan_jit(env, env_params, key, num_frames, policy, pp, truth):
+@partial(jax.jit, static_argnames=("env", "num_frames", "policy", "truth", "render"))
+def _scan_jit(env, env_params, key, num_frames, policy, pp, truth, render):
     key, k_reset = jax.random.split(key)
     obs, state = env.reset(k_reset, env_params)
 
@@ -170,7 +176,8 @@ def _scan_jit(env, env_params, key, num_frames, policy, pp, truth):
         pc2 = jax.tree.map(lambda x, y: jnp.where(done, x, y), policy.reset(pp, obs2, pc2), pc2)
         out = Dataset(obs=obs, actions=a, options=jnp.asarray(opt, jnp.int32), done=done,
                       life_lost=jnp.asarray(info.get("life_lost", False), bool), reward=r,
-                      true_pos=env.true_positions(state) if truth else None)
+                      true_pos=env.true_positions(state) if truth else None,
+                      rendered=env.render(state, env_params) if render else None)
         return (obs2, state2, pc2), out
 
     _, out = jax.lax.scan(body, (obs, state, policy.init(pp, obs)), jax.random.split(key, num_frames))
@@ -277,34 +284,32 @@ def _episodes_jit(env, env_params, key, h, num_envs, num_steps, greedy, random_p
     return jax.vmap(lambda ks, o: jax.vmap(lambda k: one(k, o))(ks))(keys, opts)
 
 
+@dataclasses.dataclass(frozen=True)
+class HoldOption:
+    """A recorder policy that holds top option ``option`` of the hierarchy (its
+    params) throughout (a random primitive each step when it is empty);
+    ``greedy``: every level acts by argmax."""
+
+    option: int = 0
+    greedy: bool = False
+
+    def init(self, h: hi.Hierarchy, obs: jax.Array) -> Any:
+        return hi.init_hstate(h, obs)
+
+    def act(self, h: hi.Hierarchy, keys: tuple, obs: jax.Array, hs: Any) -> tuple:
+        if not h.depth:
+            a = jax.random.randint(keys[0], (), 0, h.num_primitives, dtype=jnp.int32)
+            return a, a, hs
+        a, hs = hi.act(keys[0], h, hs, obs, jnp.int32(self.option), self.greedy)
+        return a, jnp.int32(self.option), hs
+
+    def reset(self, h: hi.Hierarchy, obs: jax.Array, hs: Any) -> Any:
+        return hi.init_hstate(h, obs)
+
+
 def play(env: Environment, env_params: Any, key: jax.Array, h: hi.Hierarchy, option: int, num_steps: int,
-         greedy: bool = False) -> dict[str, np.ndarray]:
-    """Hold top option ``option`` of ``h`` (a random primitive each step when
-    ``h`` is empty) for ``num_steps`` steps. Returns numpy ``frames`` (the
-    rendered frame before each step), ``obs`` and ``reward`` [num_steps, ...]."""
-    frames, obs, r = _play_jit(env, env_params, key, h, jnp.int32(option), int(num_steps), bool(greedy))
-    return {"frames": np.asarray(frames), "obs": np.asarray(obs), "reward": np.asarray(r)}
-
-
-@partial(jax.jit, static_argnames=("env", "num_steps", "greedy"))
-def _play_jit(env, env_params, key, h, option, num_steps, greedy=False):
-    key, k0 = jax.random.split(key)
-    obs, state = env.reset(k0, env_params)
-    hs = hi.init_hstate(h, obs)
-
-    def body(c, k):
-        obs, state, hs = c
-        k_act, k_step = jax.random.split(k)
-        if h.depth:
-            a, hs = hi.act(k_act, h, hs, obs, option, greedy)
-        else:
-            a = jax.random.randint(k_act, (), 0, env.num_actions, dtype=jnp.int32)
-        frame = env.render(state, env_params)
-        obs2, state2, r, term, trunc, _ = env.step(k_step, state, a, env_params)
-        if h.depth:
-            fresh = hi.init_hstate(h, obs2)
-            hs = jax.tree.map(lambda x, y: jnp.where(term | trunc, x, y), fresh, hs)
-        return (obs2, state2, hs), (frame, obs, r)
-
-    _, out = jax.lax.scan(body, (obs, state, hs), jax.random.split(key, num_steps))
-    return out
+         greedy: bool = False) -> Dataset:
+    """A recording of top option ``option`` of ``h`` held for ``num_steps``
+    steps (:class:`HoldOption`) with the rendered frames (``rendered``: for
+    GIFs and pictures of the objects)."""
+    return scan(env, env_params, key, num_steps, HoldOption(int(option), bool(greedy)), h, render=True)

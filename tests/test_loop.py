@@ -448,3 +448,43 @@ def test_next_stage_follows_algorithm_1():
     assert loop.next_stage(dataclasses.replace(s, finished=True)) is None
     # Every source tried and the reward object wanted.
     assert loop.next_stage(dataclasses.replace(s, candidate=None, source=1))[0] == "propose_reward"
+
+
+_KILLED_RUN = """
+import sys, jax
+sys.path.insert(0, {tests!r})
+from test_loop import tiny_pusher
+from hypejax import loop
+loop.run("Pusher", tiny_pusher(eps_f1_state=(2.0, 2.0), max_retries=3), jax.random.PRNGKey(5),
+         run_dir={run!r}, verbose=False)
+"""
+
+
+def test_resume_after_kill_9_is_bit_identical(tmp_path):
+    """A run killed with SIGKILL at an arbitrary moment resumes to the same
+    decisions, data and frames as the uninterrupted run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = tiny_pusher(eps_f1_state=(2.0, 2.0), max_retries=3)
+    full = loop.run("Pusher", cfg, jax.random.PRNGKey(5), run_dir=tmp_path / "full", verbose=False)
+    run = tmp_path / "killed"
+    code = _KILLED_RUN.format(tests=os.path.dirname(__file__), run=str(run))
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        done = [p for p in (run / "stages").glob("*") if not p.name.startswith(".")] if (run / "stages").exists() else []
+        if len(done) >= 3:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    assert len(_stage_dirs(run)) < len(full.stages)
+    r = loop.run("Pusher", cfg, jax.random.PRNGKey(5), run_dir=run, resume=True, verbose=False)
+    assert r.finished and [s["name"] for s in r.stages] == [s["name"] for s in full.stages]
+    assert decisions(r.log) == decisions(full.log) and r.ledger == full.ledger
+    assert_trees_equal(r.data, full.data)
