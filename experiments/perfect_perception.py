@@ -117,29 +117,29 @@ def breakout_config() -> PipelineConfig:
 def _propose_stage(data: rollouts.Dataset, tar_slice: int, src_slice: int | None, config: PipelineConfig,
                    level: int) -> Hypotheses:
     """Hypotheses for one target (perfect perception: obs slices): CHAMP
-    changepoints of the target at the source's eligible times (action changes
-    of the option one level down, or proximity, Eq. 2)."""
+    changepoints of the target at the source's eligible times
+    (:func:`hypejax.interactions.eligible_times`: action changes of the
+    options one level down, or proximity, Eq. 2)."""
     champ_cfg, prop_cfg = (config.low_champ, config.low_proposal) if level == 1 else (config.high_champ,
                                                                                          config.high_proposal)
-    obs, done = data.obs, data.done
-    tar = obs[:, tar_slice:tar_slice + 2]
+    tar = data.obs[:, tar_slice:tar_slice + 2]
     c = np.asarray(changepoints.champ(jnp.asarray(tar), champ_cfg))
-    if src_slice is None:
-        e, src = np.asarray(interactions.action_eligible(jnp.asarray(data.options))), None
-    else:
-        src = obs[:, src_slice:src_slice + 2]
-        e = np.asarray(interactions.proximity_eligible(jnp.asarray(src), jnp.asarray(tar), config.eps_prox))
     # A transition that ends an episode (or loses a life) jumps to a respawn
     # state: a teleport, not an interaction.
-    e = e & ~done & ~data.life_lost
+    stays = ~data.done & ~data.life_lost
+    if src_slice is None:
+        e, src = interactions.eligible_times(stays, actions=data.options), None
+    else:
+        src = data.obs[:, src_slice:src_slice + 2]
+        e = interactions.eligible_times(stays, tar, source=src, eps_prox=config.eps_prox)
     null = config.drop_null and src_slice is not None
     if null:
         # A changepoint after which the target rests ends an effect; jumps
-        # beyond max_disp px/step are re-placements, not motion.
+        # beyond max_disp px/step are re-placements (a block pushed off
+        # screen, a respawned ball), not motion: left in, they stretch the
+        # DP-GMM's clusters over the real displacements.
         step = np.linalg.norm(tar[1:] - tar[:-1], axis=1)
-        moved = np.zeros_like(e)
-        moved[:-1] = (step >= config.null_tol) & (step <= config.max_disp)
-        e = e & moved
+        e = e & np.append((step >= config.null_tol) & (step <= config.max_disp), False)
     hyps = propose(src, tar, c, e, prop_cfg, seed=0)
     return drop_null(hyps, config.null_tol) if null and hyps.num else hyps
 

@@ -8,7 +8,7 @@ sharded over the devices when there are several: set
 Stages:
 
 * ``gripper-option``: HyPE's first pusher option set, as an
-  :class:`hypejax.hierarchy.OptionEnv`: source = primitive actions, target =
+  :class:`hypejax.option_env.OptionEnv`: source = primitive actions, target =
   the gripper (perfect perception), 5 hypotheses (stay and 3 px up, down,
   left, right per agent step), an ``OptionSetPolicy`` of 5 MLP heads. The
   return is the intrinsic reward of Eq. (6) per 300-step episode.
@@ -35,8 +35,10 @@ import jax
 import numpy as np
 
 import envs
+from experiments.baselines import state_env
 from hypejax import sweep as sw
-from hypejax.hierarchy import OptionEnv, OptionEnvConfig, OptionEnvParams, hierarchy
+from hypejax.hierarchy import hierarchy
+from hypejax.option_env import OptionEnv, OptionEnvConfig, OptionEnvParams
 from hypejax.perception import primitive_actions, state_slice
 from hypejax.networks import MLPPolicy, OptionSetPolicy
 from hypejax.ppo import PPOConfig, check_finite, make_train
@@ -61,7 +63,6 @@ def build_stage(stage: str) -> tuple[Any, Any, Any]:
         net = OptionSetPolicy(num_options=env.num_options, policy=MLPPolicy(env.num_actions))
         return env, env.default_params, net
     if stage in ("ppo-pusher", "ppo-breakout-state"):
-        from experiments.baselines import state_env
 
         env, params = state_env("pusher" if stage == "ppo-pusher" else "breakout", 5000)
         return env, params, MLPPolicy(env.num_actions)

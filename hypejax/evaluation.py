@@ -57,13 +57,8 @@ from flax import struct
 from envs.core import Box, Environment
 from hypejax import hierarchy as hier
 from hypejax.es_policy import ESConfig, make_es_train
-from hypejax.hierarchy import (
-    Hierarchy,
-    OptionEnv,
-    OptionEnvConfig,
-    OptionEnvParams,
-    OptionSet,
-)
+from hypejax.hierarchy import Hierarchy
+from hypejax.option_env import OptionEnv, OptionEnvConfig, OptionEnvParams
 from hypejax.perception import Perception
 from hypejax.networks import (
     MeanEmbeddingPolicy,
@@ -84,7 +79,6 @@ __all__ = [
     "causal_test",
     "learn_option_set",
     "measure_options",
-    "subset",
 ]
 
 LEARNERS = ("ppo", "es")
@@ -417,23 +411,6 @@ class EvaluationResult:
         }
 
 
-def subset(options: OptionSet, keep: Any) -> OptionSet | None:
-    """The options ``keep`` (bool[K] mask or int indices) of an OptionSet whose
-    policy is an :class:`OptionSetPolicy`: heads sliced from the stacked
-    params, hypotheses sliced alike. None when nothing is kept."""
-    keep = np.asarray(keep)
-    idx = np.flatnonzero(keep) if keep.dtype == np.bool_ else keep.astype(np.int64)
-    if idx.size == 0:
-        return None
-    if not isinstance(options.policy, OptionSetPolicy):
-        raise TypeError(f"subset needs an OptionSetPolicy, got {type(options.policy).__name__}")
-    hyps = options.hypotheses
-    sub_h = hyps.replace(means=hyps.means[idx], eps=hyps.eps[idx], counts=hyps.counts[idx])
-    params = jax.tree.map(lambda p: p[idx], options.params)
-    policy = OptionSetPolicy(num_options=int(idx.size), policy=options.policy.policy)
-    return options.replace(hypotheses=sub_h, params=params, policy=policy)
-
-
 def _empty_result(name: str, reason: str) -> EvaluationResult:
     z = jnp.zeros((0,), jnp.float32)
     return EvaluationResult(
@@ -692,7 +669,7 @@ def learn_option_set(
         rel_scale=config.option_env.rel_scale,
         name=config.name,
     )
-    confirmed = subset(trained, np.asarray(causal.passed))
+    confirmed = hier.subset(trained, np.asarray(causal.passed))
     reason = "" if confirmed is not None else (
         f"option set {config.name!r}: no option passed the causal test (Eq. 8): "
         f"learned - random = {np.asarray(causal.diff).round(4).tolist()} < eps_causal="

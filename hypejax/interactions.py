@@ -30,7 +30,8 @@ __all__ = [
     "f1_precision_recall",
     "f1_score",
     "correlated_interactions",
-    "changes_and_eligible",
+    "track_changes",
+    "eligible_times",
     "motion_mask",
 ]
 
@@ -206,34 +207,29 @@ def correlated_interactions(c: jax.Array, e: jax.Array) -> jax.Array:
 
 
 # ------------------------------------------------------ masks over a dataset
-def changes_and_eligible(
-    tar: np.ndarray,
-    valid: np.ndarray,
-    direction_threshold: float,
-    *,
-    actions: np.ndarray | None = None,
-    source: np.ndarray | None = None,
-    eps_prox: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Host-side masks of a recording for Eqs. (2)-(4): ``(c, e)`` bool[T].
-
-    ``c``: changepoints of the target track ``tar`` f32[T, 2] (a velocity
-    change above ``direction_threshold`` px/frame; frames t-1, t, t+1 in one
-    episode, ``valid`` bool[T] False on the first frame after a reset). ``e``:
-    the source's eligible times, valid ones only: action changes of
-    ``actions`` int[T] (an abstract source) or proximity within ``eps_prox``
-    px of ``source`` f32[T, 2].
-    """
+def track_changes(tar: np.ndarray, valid: np.ndarray, direction_threshold: float) -> np.ndarray:
+    """bool[T] changepoints of a target track ``tar`` f32[T, 2] (a velocity
+    change above ``direction_threshold`` px/frame) whose frames t-1, t, t+1
+    lie in one episode (``valid`` bool[T]: False on the first frame after a
+    reset). Host side, over a recording."""
     valid = np.asarray(valid, bool)
     c = np.asarray(direction_changes(jnp.asarray(tar), direction_threshold))
-    c = c & valid & np.concatenate([[False], valid[:-1]]) & np.concatenate([valid[1:], [False]])
+    return (c & valid & np.concatenate([[False], valid[:-1]]) & np.concatenate([valid[1:], [False]])).astype(bool)
+
+
+def eligible_times(valid: np.ndarray, tar: np.ndarray | None = None, *, actions: np.ndarray | None = None,
+                   source: np.ndarray | None = None, eps_prox: float = 0.0) -> np.ndarray:
+    """bool[T] eligible times of a source over a recording, valid ones only:
+    action changes of ``actions`` int[T] (an abstract source, Sec. III.A), or
+    the source track ``source`` f32[T, 2] within ``eps_prox`` px of ``tar``
+    (Eq. 2). Host side."""
     if (actions is None) == (source is None):
-        raise ValueError("changes_and_eligible needs exactly one of actions (abstract source) or source")
+        raise ValueError("eligible_times needs exactly one of actions (abstract source) or source")
     if actions is not None:
         e = np.asarray(action_eligible(jnp.asarray(actions)))
     else:
         e = np.asarray(proximity_eligible(jnp.asarray(source, jnp.float32), jnp.asarray(tar), eps_prox))
-    return c.astype(bool), (e & valid).astype(bool)
+    return (e & np.asarray(valid, bool)).astype(bool)
 
 
 def motion_mask(tar: np.ndarray, valid: np.ndarray, jump_max: float,

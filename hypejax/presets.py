@@ -26,7 +26,7 @@ from hypejax import discovery as disc
 from hypejax import proposal as prop
 from hypejax.es_policy import ESConfig
 from hypejax.evaluation import EvaluationConfig, PolicyClass
-from hypejax.hierarchy import OptionEnvConfig
+from hypejax.option_env import OptionEnvConfig
 from hypejax.loop import HyPEConfig
 from hypejax.ppo import PPOConfig
 

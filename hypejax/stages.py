@@ -234,10 +234,11 @@ def _state_slices(s: LoopState) -> list[int]:
 
 
 def _masks(cfg, src_p, data, tar, valid):
+    """Changepoints of the target and the source's eligible times, bool[T]."""
+    c = ia.track_changes(tar, valid, cfg.direction_threshold)
     if src_p.abstract:
-        return ia.changes_and_eligible(tar, valid, cfg.direction_threshold, actions=data.actions)
-    return ia.changes_and_eligible(tar, valid, cfg.direction_threshold, source=pe.positions(src_p, data.obs),
-                                   eps_prox=cfg.eps_prox)
+        return c, ia.eligible_times(valid, actions=data.actions)
+    return c, ia.eligible_times(valid, tar, source=pe.positions(src_p, data.obs), eps_prox=cfg.eps_prox)
 
 
 def propose(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:

@@ -17,6 +17,7 @@ import envs
 from hypejax import evaluation as ev
 from hypejax import perception as pe
 from hypejax import hierarchy as H
+from hypejax import option_env as oe
 from hypejax import rollouts
 from hypejax.networks import ESOptionMLP
 from hypejax.ppo import NonFiniteLossError, PPOConfig
@@ -28,7 +29,7 @@ GRIPPER = make_hypotheses([[0, 0], [-3, 0], [3, 0]], 0.5)
 TINY = ev.EvaluationConfig(
     learner="ppo",
     ppo=PPOConfig(num_envs=2, num_steps=16, total_timesteps=64, update_epochs=1, num_minibatches=2),
-    option_env=H.OptionEnvConfig(switch_every=5, use_changepoint=False),
+    option_env=oe.OptionEnvConfig(switch_every=5, use_changepoint=False),
     eval_envs=2, eval_steps=16, network="mlp", mlp_hidden=(8,), name="gripper",
 )
 
@@ -139,7 +140,7 @@ def test_learn_option_set_deterministic(pusher, tiny_result):
 
 def test_subset_keeps_heads_and_adds_to_hierarchy(tiny_result):
     trained = tiny_result.trained
-    sub = ev.subset(trained, np.array([False, True, True]))
+    sub = H.subset(trained, np.array([False, True, True]))
     assert sub.num_options == 2
     h = H.hierarchy(5).add(sub)
     env, params = envs.make("Pusher")
@@ -151,7 +152,7 @@ def test_subset_keeps_heads_and_adds_to_hierarchy(tiny_result):
         np.testing.assert_allclose(
             np.asarray(logits(sub, jnp.int32(j))), np.asarray(logits(trained, jnp.int32(k))), rtol=1e-6
         )
-    assert h.depth == 1 and ev.subset(trained, np.zeros(3, bool)) is None
+    assert h.depth == 1 and H.subset(trained, np.zeros(3, bool)) is None
 
 
 @pytest.mark.slow  # its own compile (~15 s)
@@ -159,9 +160,9 @@ def test_measure_random_is_uniform_rate(pusher):
     """A random policy over 5 primitives moves the gripper up on ~1/5 of steps."""
     env, params = pusher
     hyps = make_hypotheses([[-3, 0]], 0.5)
-    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.primitive_actions(),
+    op = oe.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.primitive_actions(),
                            target=pe.state_slice(0), hypotheses=hyps)
-    oenv = H.OptionEnv(env, op, H.OptionEnvConfig(use_changepoint=False))
+    oenv = oe.OptionEnv(env, op, oe.OptionEnvConfig(use_changepoint=False))
     r, hit = jax.jit(lambda k: ev.measure_options(k, oenv, op, None, None, 8, 100))(jax.random.key(1))
     assert r.shape == (1,) and 0.12 < float(r[0]) < 0.26
     np.testing.assert_allclose(np.asarray(r), np.asarray(hit))
@@ -346,10 +347,10 @@ def test_margin_fitness_weights_each_reward_by_its_distance_inside_eps_prox(push
     # Every step rewarded (B_k always true, no C factor, E within 100 px), so
     # the margin fitness is the margin itself: 1 - ||block - gripper|| / 100.
     hyps = make_hypotheses([[0.0, 0.0]], 100.0)
-    ocfg = H.OptionEnvConfig(switch_every=1000, eps_prox=100.0, use_changepoint=False)
-    op = H.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.state_slice(0),
+    ocfg = oe.OptionEnvConfig(switch_every=1000, eps_prox=100.0, use_changepoint=False)
+    op = oe.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.state_slice(0),
                            target=pe.state_slice(2), hypotheses=hyps)
-    oenv = H.OptionEnv(env, op, ocfg)
+    oenv = oe.OptionEnv(env, op, ocfg)
     plain = ev._FixedOption(oenv, features_only=True)
     margin = ev._FixedOption(oenv, features_only=True, margin=True)
     fp = ev._FixedParams(op, jnp.int32(0))

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hypejax.hierarchy import OptionEnv, OptionEnvConfig, OptionEnvParams, act, hierarchy, init_hstate, option_set
+from hypejax.hierarchy import act, hierarchy, init_hstate, option_set
+from hypejax.option_env import OptionEnv, OptionEnvConfig, OptionEnvParams
 from hypejax.perception import from_extractor, learned, locate, primitive_actions, state_slice
 from hypejax.networks import NUM_FEATURES, MLPPolicy, OptionSetPolicy
 from hypejax.proposal import make_hypotheses

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from hypejax import interactions as ia
 from hypejax.interactions import (
     action_eligible,
     correlated_interactions,
@@ -185,3 +186,43 @@ def test_bad_input_errors():
         f1_score(B(0, 1), B(0, 1), mask=B(1, 1, 1))
     with pytest.raises(ValueError, match="differ"):
         correlated_interactions(B(0, 1), B(0))
+
+
+# ------------------------------------------------------ masks over a recording
+def test_track_changes_need_three_frames_in_one_episode():
+    tar = np.zeros((8, 2), np.float32)
+    tar[:4, 1] = np.arange(4) * 2.0          # moving right ...
+    tar[4:, 1] = 6.0                          # ... then at rest: a change at t=3
+    valid = np.ones(8, bool)
+    c = ia.track_changes(tar, valid, 0.5)
+    assert np.flatnonzero(c).tolist() == [3]
+    valid[4] = False                          # a reset right after t=3
+    assert not ia.track_changes(tar, valid, 0.5)[3]
+
+
+def test_eligible_times_by_action_change_or_proximity():
+    valid = np.array([True, True, True, False, True])
+    acts = np.array([0, 0, 1, 1, 2])
+    np.testing.assert_array_equal(ia.eligible_times(valid, actions=acts), [False, False, True, False, True])
+    tar = np.zeros((5, 2), np.float32)
+    src = np.array([[0, 9], [0, 7], [0, 1], [0, 0], [0, 20]], np.float32)
+    np.testing.assert_array_equal(ia.eligible_times(valid, tar, source=src, eps_prox=8.0),
+                                  [False, True, True, False, False])
+    with pytest.raises(ValueError, match="exactly one"):
+        ia.eligible_times(valid, tar)
+
+
+def test_motion_mask_drops_resets_jumps_and_the_step_after_a_jump():
+    tar = np.array([[0, 0], [0, 2], [0, 4], [0, 30], [0, 32], [0, 34], [0, 36]], np.float32)
+    valid = np.ones(7, bool)
+    motion, step = ia.motion_mask(tar, valid, jump_max=10.0)
+    np.testing.assert_allclose(step[:3], [2, 2, 26])
+    # t=0 has no step before it; t=2 jumps; t=3's step before it was that
+    # jump; the last transition has no frame t+1.
+    assert motion.tolist() == [False, True, False, False, True, True, False]
+    # Beyond 3x the median speed (2 px) is a jump too, even under jump_max.
+    slow = np.array([[0, 0], [0, 2], [0, 4], [0, 11], [0, 13], [0, 15]], np.float32)
+    m, _ = ia.motion_mask(slow, np.ones(6, bool), jump_max=25.0, speed_factor=3.0)
+    assert m.tolist() == [False, True, False, False, True, False]
+    valid[2] = False  # a reset before frame 2: transition 1 spans it
+    assert not ia.motion_mask(tar, valid, 10.0)[0][1]
