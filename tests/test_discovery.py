@@ -249,8 +249,17 @@ def test_discovers_pusher_gripper_from_frames():
     t0 = time.perf_counter()
     result = dc.discover(d.frames, d.actions, dc.PADDLE_SEARCH, jax.random.PRNGKey(0), done=d.done, verbose=False)
     wall = time.perf_counter() - t0
-    ok = _within(result.trajectory, d.true_pos["gripper"])
-    print(f"\ngripper: {ok.mean():.3f} of 2000 frames within 2 px, F1 {float(result.f1):.3f}, {wall:.1f} s")
+    # A point of the gripper, tracked: the U-shaped gripper's drawn pixels
+    # have their centroid 2.5 px below its box centre, and the search lands on
+    # either point depending on the data (seeds 0, 1 of this recorder: the
+    # centroid; seed 2: the centre). So: a constant offset inside the 8x8 box,
+    # and every frame within 2 px of it.
+    diff = np.asarray(result.trajectory) - np.asarray(d.true_pos["gripper"])
+    offset = np.median(diff, axis=0)
+    ok = np.linalg.norm(diff - offset, axis=-1) <= 2.0
+    print(f"\ngripper: offset {offset.round(2).tolist()} px, {ok.mean():.3f} of 2000 frames within 2 px of it, "
+          f"F1 {float(result.f1):.3f}, {wall:.1f} s")
+    assert np.all(np.abs(offset) <= 4.0), offset
     assert ok.mean() >= 0.95
     assert bool(result.found)
 
