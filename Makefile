@@ -23,7 +23,7 @@ $(BSTAMP): $(STAMP)
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(TWO_DEVICES) $(PY) -m experiments.breakout --quick
+	$(TWO_DEVICES) $(PY) -m experiments.breakout --quick --overwrite
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests

@@ -1,7 +1,8 @@
 """Breakout from pixels with the automatic HyPE loop.
 
-    python -m experiments.breakout [--quick] [--out DIR] [--seed N] [--resume]
-                                   [--max-stages K] [--frame-budget F]
+    python -m experiments.breakout [--quick] [--seed N] [--out DIR] [--resume | --overwrite]
+                                   [--set PATH=VALUE ...] [--max-stages K] [--frame-budget F]
+                                   [--print-config]
 
 Runs :func:`hypejax.loop.run` (random data -> paddle from the primitive
 actions -> paddle options -> ball from the paddle -> ball option, each step
@@ -27,6 +28,7 @@ counted in ``frames`` (all env frames the loop used for learning).
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import time
 from pathlib import Path
@@ -34,6 +36,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 import envs
 from envs import viz
@@ -44,17 +47,76 @@ ENV = "breakout"
 SCORE_METRIC = "blocks per 5-ball game"
 
 
-def parser(description: str, default_out: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="small budget (a couple of minutes on a laptop CPU)")
-    ap.add_argument("--out", type=Path, default=Path(default_out), help="run directory")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--resume", action="store_true", help="continue after the last finished stage in --out")
-    ap.add_argument("--max-stages", type=int, default=None, help="stop after this many stages (resume later)")
-    ap.add_argument("--frame-budget", type=int, default=None, help="override the preset's frame budget")
-    ap.add_argument("--test-games", type=int, default=None, help="games/episodes of the final test")
-    ap.add_argument("--quiet", action="store_true", help="no progress lines")
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {v}")
+        return v
+
+    return parse
+
+
+def parser(description: str, env_key: str) -> argparse.ArgumentParser:
+    """The command line shared by the HyPE experiments (``env_key`` names the
+    default run directory ``runs/<env_key>[-quick]-seed<N>``)."""
+    ap = argparse.ArgumentParser(description=description, formatter_class=_Help)
+    ap.add_argument("--quick", action="store_true", help="small budgets: a few minutes on a 2-core CPU")
+    ap.add_argument("--seed", type=int, default=0, help="base PRNG seed of the run")
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"run directory (default: runs/{env_key}[-quick]-seed<N>)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue the run in --out after its last complete stage")
+    mode.add_argument("--overwrite", action="store_true", help="replace the run in --out (it is deleted)")
+    ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="overrides",
+                    help="set a field of the preset, a dotted path into loop.HyPEConfig (an integer indexes a "
+                         "tuple), e.g. --set evaluation.1.es.population_size=12; VALUE is a Python literal "
+                         "(a bare word is a string); repeatable")
+    ap.add_argument("--max-stages", type=_count(0), default=None, help="stop after this many stages (resume later)")
+    ap.add_argument("--frame-budget", type=_count(1), default=None, help="the preset's frame budget instead")
+    ap.add_argument("--test-games", type=_count(1), default=None, help="games/episodes of the final test")
+    ap.add_argument("--print-config", action="store_true", help="print the config the run would use and exit")
+    ap.add_argument("--quiet", action="store_true", help="no progress on the terminal (metrics.jsonl is still written)")
     return ap
+
+
+def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: str,
+              config: loop.HyPEConfig) -> tuple[loop.HyPEConfig, Path]:
+    """The run's config (preset, ``--set``, budget flags) and run directory,
+    checked before any heavy work: bad input exits with argparse's message
+    (status 2) instead of a traceback."""
+    changes = {}
+    for item in args.overrides:
+        path, eq, text = item.partition("=")
+        if not eq or not path:
+            ap.error(f"--set expects PATH=VALUE, got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        changes[path.strip()] = value
+    if args.max_stages is not None:
+        changes["max_stages"] = args.max_stages
+    if args.frame_budget is not None:
+        changes["frame_budget"] = args.frame_budget
+    try:
+        config = presets.overlay(config, changes)
+    except (KeyError, ValueError, TypeError) as e:
+        ap.error(f"--set: {e.args[0] if e.args else e}")
+    out = args.out if args.out is not None else Path("runs") / f"{env_key}{'-quick' if args.quick else ''}-seed{args.seed}"
+    has_run = out.exists() and any(out.iterdir())
+    if args.resume and not (out / "stages").is_dir():
+        ap.error(f"--resume: {out} holds no run to resume (no stages/ folder)")
+    if has_run and not (args.resume or args.overwrite):
+        ap.error(f"{out} already holds files; pass --resume to continue its run or --overwrite to replace it")
+    return config, out
 
 
 def best_option(result: loop.HyPEResult) -> int:
@@ -186,17 +248,15 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
 
 
 def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, score_metric: str,
-                   test_games: int, test_steps: int, title: str) -> dict:
-    """Shared by the Breakout and Pusher entry points."""
-    out: Path = args.out
+                   test_games: int, test_steps: int, title: str, out: Path) -> dict:
+    """Shared by the Breakout and Pusher entry points: the loop, the final
+    test and the artifacts of the run directory ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    if args.max_stages is not None:
-        config = dataclasses_replace(config, max_stages=args.max_stages)
-    if args.frame_budget is not None:
-        config = dataclasses_replace(config, frame_budget=args.frame_budget)
     key = jax.random.PRNGKey(args.seed)
     t0 = time.perf_counter()
-    result = loop.run(config.env_name, config, key, run_dir=out, resume=args.resume, verbose=not args.quiet)
+    with Progress(config.frame_budget, enabled=not args.quiet) as bar:
+        result = loop.run(config.env_name, config, key, run_dir=out, resume=args.resume, verbose=False,
+                          progress_fn=bar.update)
     env, env_params = envs.make(config.env_name, **dict(config.env_overrides))
     k_test, k_gif, k_pic, k_grade = jax.random.split(jax.random.fold_in(key, 10_000), 4)
     # Final test: the best top option held for whole episodes.
@@ -221,19 +281,41 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     return res
 
 
-def dataclasses_replace(obj: Any, **kw: Any) -> Any:
-    import dataclasses
+class Progress:
+    """A tqdm bar over the frame budget (frames any stage used, with ETA) that
+    prints the loop's decisions above it."""
 
-    return dataclasses.replace(obj, **kw)
+    def __init__(self, total: int, enabled: bool = True):
+        self.enabled, self.total, self.bar = enabled, int(total), None
+
+    def __enter__(self) -> "Progress":
+        if self.enabled:
+            self.bar = tqdm(total=self.total, unit="frame", unit_scale=True, dynamic_ncols=True, desc="HyPE")
+        return self
+
+    def update(self, stage: int, text: str, frames: int) -> None:
+        if self.bar is None:
+            return
+        self.bar.write(f"[hype {stage:02d}] {text}")
+        self.bar.n = min(int(frames), self.total)
+        self.bar.refresh()
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def main(argv: list[str] | None = None) -> dict:
-    args = parser(__doc__, "runs/breakout").parse_args(argv)
-    config = presets.quick("breakout") if args.quick else presets.full("breakout")
+    ap = parser(__doc__, ENV)
+    args = ap.parse_args(argv)
+    config, out = configure(ap, args, ENV, presets.quick("breakout") if args.quick else presets.full("breakout"))
+    if args.print_config:
+        print(config)
+        return {"config": config}
     games = args.test_games or (4 if args.quick else 20)
     steps = 1000 if args.quick else 20_000
     # A game ends after 5 balls or the preset's truncation limit.
-    return run_experiment(args, ENV, "HyPE", config, SCORE_METRIC, games, steps, "HyPE on Breakout (pixels)")
+    return run_experiment(args, ENV, "HyPE", config, SCORE_METRIC, games, steps, "HyPE on Breakout (pixels)", out)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,27 @@
 """hypejax: HyPE (Hypothesis Proposal and Evaluation) in JAX.
 
-A module per HyPE stage; every stage is a pure function over pytrees.
+A module per HyPE stage; every stage is a pure function over pytrees. The
+submodules load on first use (``import hypejax; hypejax.loop.run(...)``), so
+``import hypejax`` stays cheap.
 """
 
+import importlib
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "changepoints", "checkpoint", "data", "discovery", "es_policy", "evaluation", "extractors", "hierarchy",
+    "initializers", "interactions", "loop", "networks", "option_env", "perception", "ppo", "presets",
+    "proposal", "rewards", "rollouts", "runs", "stages", "sweep",
+]
+
+
+def __getattr__(name: str):
+    # PEP 562: a submodule on first attribute access.
+    if name in __all__:
+        return importlib.import_module(f"hypejax.{name}")
+    raise AttributeError(f"module 'hypejax' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

@@ -84,8 +84,8 @@ class ESConfig:
             raise ValueError(f"ESConfig.max_frames must be an int >= 0, got {self.max_frames!r}")
         if self.population_size < 2:
             raise ValueError("ESConfig.population_size must be >= 2 for CMA-ES")
-        if not self.sigma0 > 0:
-            raise ValueError(f"ESConfig.sigma0 must be > 0, got {self.sigma0}")
+        if not (np.isfinite(self.sigma0) and self.sigma0 > 0):
+            raise ValueError(f"ESConfig.sigma0 must be a finite number > 0, got {self.sigma0!r}")
 
 
 class PolicyMLP(nn.Module):

@@ -276,7 +276,7 @@ def run(
     run_dir: str | Path | None = None,
     resume: bool = False,
     verbose: bool = True,
-    progress_fn: Callable[[int, str], None] | None = None,
+    progress_fn: Callable[[int, str, int], None] | None = None,
 ) -> HyPEResult:
     """Run (or resume) the HyPE loop.
 
@@ -292,8 +292,8 @@ def run(
             config, env or key is refused with ``CheckpointError``). Without
             it an existing run is overwritten.
         verbose: print a progress line per decision (``[hype NN] ...``).
-        progress_fn: called with ``(stage index, line)`` for every progress
-            line (in addition to printing when ``verbose``).
+        progress_fn: called with ``(stage index, line, frames so far)`` for
+            every progress line (in addition to printing when ``verbose``).
     """
     if not isinstance(config, HyPEConfig):
         raise TypeError(f"config must be a HyPEConfig, got {type(config).__name__}")
@@ -325,18 +325,18 @@ def run(
     ran = 0
     while (nxt := next_stage(state)) is not None:
         if config.max_stages is not None and ran >= config.max_stages:
-            rd.say(state.stage, f"stopped after {ran} stages (max_stages); resume to continue")
+            rd.say(state.stage, f"stopped after {ran} stages (max_stages); resume to continue", state.frames)
             break
         name, stage = nxt
         ran += 1
         if name.startswith(_BUDGETED) and state.frames >= config.frame_budget:
             out = Events()
             state = finish(state, out, f"frame budget spent ({state.frames} >= {config.frame_budget})")
-            rd.emit(state.stage, out)
+            rd.emit(state.stage, out, state.frames)
             break
         t0, before, chunks = time.perf_counter(), state.frames, len(state.data)
         state, out = stage(ctx, state, jax.random.fold_in(key, state.stage))
-        rd.emit(state.stage, out)
+        rd.emit(state.stage, out, state.frames)
         stage_id, new = f"{state.stage:02d}_{name}", state.data[-1] if len(state.data) > chunks else None
         record = {"name": name, "frames": state.frames - before, "wall_s": round(time.perf_counter() - t0, 3)}
         state = dataclasses.replace(state, stage=state.stage + 1, stages=state.stages + (record,),
@@ -362,7 +362,7 @@ def _resume(rd: runs.RunDir) -> LoopState | None:
             raise checkpoint.CheckpointError(f"stage checkpoint {rd.stages / stage_id} holds no data chunk; "
                                              "delete the run directory and start again")
         chunks.append(d["new_data"])
-    rd.say(state.stage, f"resumed after stage {name} ({state.frames} frames so far)")
+    rd.say(state.stage, f"resumed after stage {name} ({state.frames} frames so far)", state.frames)
     return dataclasses.replace(state, data=tuple(chunks))
 
 

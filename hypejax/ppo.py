@@ -116,9 +116,14 @@ class PPOConfig:
             raise ValueError(
                 f"gamma and gae_lambda must lie in [0, 1], got {self.gamma}, {self.gae_lambda}"
             )
-        for name in ("clip_eps", "lr", "max_grad_norm"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("clip_eps", "lr", "max_grad_norm", "adam_eps"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"PPOConfig.{name} must be a finite number > 0, got {v!r}")
+        for name in ("ent_coef", "vf_coef"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"PPOConfig.{name} must be a finite number >= 0, got {v!r}")
 
     @property
     def batch_size(self) -> int:

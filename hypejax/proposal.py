@@ -142,8 +142,10 @@ class ProposalConfig:
             raise ValueError(f"n_components must be >= 1, got {self.n_components}")
         if self.min_count < 1:
             raise ValueError(f"min_count must be >= 1, got {self.min_count}")
-        if self.eps_scale < 0 or self.eps_floor < 0:
-            raise ValueError("eps_scale and eps_floor must be >= 0")
+        for name in ("eps_scale", "eps_floor"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"ProposalConfig.{name} must be a finite number >= 0, got {v!r}")
 
 
 def _empty(dim: int, reason: str, diagnostics: dict[str, Any]) -> Hypotheses:

@@ -47,12 +47,12 @@ class RunDir:
 
     ``meta``: the run's identity (``config_hash``, ``env``, ``key``), written
     into every checkpoint and required of every checkpoint read back.
-    ``progress_fn(stage, line)`` receives every progress line; ``verbose``
-    also prints it as ``[hype NN] line``.
+    ``progress_fn(stage, line, frames)`` receives every progress line with the
+    frames spent so far; ``verbose`` also prints it as ``[hype NN] line``.
     """
 
     def __init__(self, path: str | Path | None, meta: dict, verbose: bool = True,
-                 progress_fn: Callable[[int, str], None] | None = None):
+                 progress_fn: Callable[[int, str, int], None] | None = None):
         self.path = None if path is None else Path(path)
         self.meta, self.verbose, self.progress_fn = dict(meta), verbose, progress_fn
         self.log: list[dict] = []
@@ -63,14 +63,15 @@ class RunDir:
     def stages(self) -> Path:
         return self.path / "stages"
 
-    def emit(self, stage: int, events: list) -> None:
-        """Log ``(event, fields)`` entries, show ``(None, text)`` ones."""
+    def emit(self, stage: int, events: list, frames: int = 0) -> None:
+        """Log ``(event, fields)`` entries, show ``(None, text)`` ones
+        (``frames``: spent so far, for progress)."""
         for event, fields in events:
             if event is None:
                 if self.verbose:
                     print(f"[hype {stage:02d}] {fields}", flush=True)
                 if self.progress_fn is not None:
-                    self.progress_fn(stage, fields)
+                    self.progress_fn(stage, fields, int(frames))
                 continue
             rec = json.loads(json.dumps({"stage": stage, "event": event, **fields}, default=to_json))
             self.log.append(rec)
@@ -78,8 +79,8 @@ class RunDir:
                 with open(self.path / LOG_NAME, "a") as f:
                     f.write(json.dumps(rec, sort_keys=True) + "\n")
 
-    def say(self, stage: int, text: str) -> None:
-        self.emit(stage, [(None, text)])
+    def say(self, stage: int, text: str, frames: int = 0) -> None:
+        self.emit(stage, [(None, text)], frames)
 
     def clear(self) -> None:
         """Forget an earlier run in this directory (a fresh start)."""

@@ -71,6 +71,65 @@ def test_cli_rejects_bad_perception(tmp_path):
         pusher.main(["--quick", "--out", str(tmp_path), "--perception", "sonar"])
 
 
+def _exit_message(capsys, argv, mod=breakout) -> str:
+    with pytest.raises(SystemExit) as e:
+        mod.main(argv)
+    assert e.value.code == 2  # argparse's usage error, before any heavy work
+    return capsys.readouterr().err
+
+
+def test_a_second_run_into_the_same_out_keeps_the_first(tmp_path, capsys):
+    out = tmp_path / "pu"
+    pusher.main(["--quick", "--out", str(out), "--max-stages", "1", "--test-games", "2", "--quiet"])
+    before = (out / "metrics.jsonl").read_text()
+    err = _exit_message(capsys, ["--quick", "--out", str(out), "--quiet"], pusher)
+    assert "--resume" in err and "--overwrite" in err
+    assert (out / "metrics.jsonl").read_text() == before and any((out / "stages").iterdir())
+    # --overwrite starts again.
+    pusher.main(["--quick", "--out", str(out), "--max-stages", "1", "--test-games", "2", "--quiet", "--overwrite"])
+    assert (out / "metrics.jsonl").read_text().count('"event": "start"') == 1
+
+
+def test_resume_of_a_directory_without_a_run_is_an_error(tmp_path, capsys):
+    err = _exit_message(capsys, ["--quick", "--out", str(tmp_path / "typo"), "--resume", "--quiet"])
+    assert "no run to resume" in err
+    assert not (tmp_path / "typo" / "metrics.jsonl").exists()
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--frame-budget", "-5"], "must be >= 1"),
+    (["--max-stages", "-1"], "must be >= 0"),
+    (["--test-games", "0"], "must be >= 1"),
+    (["--set", "evaluation.7.name=x"], "preset path"),
+    (["--set", "random_framez=3"], "no field"),
+    (["--set", "random_frames=0"], "positive int"),
+    (["--set", "random_frames"], "PATH=VALUE"),
+    (["--resume", "--overwrite"], "not allowed with"),
+])
+def test_bad_command_lines_name_the_problem(tmp_path, capsys, argv, match):
+    err = _exit_message(capsys, ["--quick", "--out", str(tmp_path / "x"), "--quiet", *argv])
+    assert match in err, err
+
+
+def test_set_reaches_any_config_field(tmp_path, capsys):
+    res = breakout.main(["--quick", "--out", str(tmp_path / "x"), "--print-config", "--frame-budget", "1234",
+                         "--set", "evaluation.1.es.population_size=12", "--set", "proposal.1.rank=count",
+                         "--set", "mask_size=(2, 7)"])
+    c = res["config"]
+    assert c.evaluation[1].es.population_size == 12 and c.proposal[1].rank == "count"
+    assert c.mask_size == (2, 7) and c.frame_budget == 1234
+    assert "population_size=12" in capsys.readouterr().out
+    assert not (tmp_path / "x").exists()  # nothing ran
+
+
+def test_default_run_directory_names_the_seed(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "breakout-quick-seed3").mkdir(parents=True)
+    (tmp_path / "runs" / "breakout-quick-seed3" / "notes.txt").write_text("mine")
+    err = _exit_message(capsys, ["--quick", "--seed", "3", "--quiet"])
+    assert "breakout-quick-seed3" in err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mod,env_key,extra", [(breakout, "breakout", []), (pusher, "pusher", []),
                                                (pusher, "pusher", ["--perception", "pixels"])])

@@ -373,7 +373,7 @@ def test_torn_stage_folder_resumes_from_the_stage_before(short, tmp_path):
     lines = []
     # Only the torn stage is left to run.
     r = loop.run("Pusher", tiny_pusher(max_stages=1), jax.random.PRNGKey(3), run_dir=run, resume=True,
-                 verbose=False, progress_fn=lambda i, text: lines.append(text))
+                 verbose=False, progress_fn=lambda i, text, frames: lines.append(text))
     assert any("incomplete" in t and torn.name in t for t in lines)
     assert [s["name"] for s in r.stages] == [s["name"] for s in full.stages]
     assert decisions(r.log) == decisions(full.log)

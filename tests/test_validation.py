@@ -1,0 +1,48 @@
+"""Configs refuse values that would train "successfully" into nonsense, naming the field."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hypejax.es_policy import ESConfig
+from hypejax.ppo import PPOConfig
+from hypejax.proposal import ProposalConfig
+
+
+@pytest.mark.parametrize("field,value", [
+    ("lr", math.nan), ("lr", math.inf), ("lr", -1.0), ("clip_eps", math.nan), ("max_grad_norm", math.nan),
+    ("max_grad_norm", math.inf), ("ent_coef", math.nan), ("ent_coef", -0.1), ("vf_coef", -0.5),
+    ("adam_eps", -1e-5), ("adam_eps", 0.0),
+])
+def test_ppo_config_refuses_non_finite_or_out_of_range(field, value):
+    with pytest.raises(ValueError, match=f"PPOConfig.{field}"):
+        PPOConfig(**{field: value})
+
+
+@pytest.mark.parametrize("value", [math.inf, math.nan, 0.0, -1.0])
+def test_es_config_refuses_a_bad_step_size(value):
+    with pytest.raises(ValueError, match="ESConfig.sigma0"):
+        ESConfig(sigma0=value)
+
+
+@pytest.mark.parametrize("field,value", [("eps_scale", math.nan), ("eps_floor", math.inf), ("eps_scale", -1.0)])
+def test_proposal_config_refuses_bad_tolerances(field, value):
+    with pytest.raises(ValueError, match=f"ProposalConfig.{field}"):
+        ProposalConfig(**{field: value})
+
+
+def test_valid_configs_are_accepted():
+    PPOConfig(ent_coef=0.0, vf_coef=0.0)
+    ESConfig(sigma0=2.0)
+    ProposalConfig(eps_scale=0.0, eps_floor=0.0)
+
+
+def test_import_hypejax_exposes_its_submodules():
+    import hypejax
+
+    assert callable(hypejax.loop.run) and callable(hypejax.presets.quick)
+    assert "stages" in dir(hypejax)
+    with pytest.raises(AttributeError, match="no attribute"):
+        hypejax.nonexistent
