@@ -11,7 +11,8 @@ decided by the paper's tests) and writes to the run directory:
 * ``metrics.jsonl``        every decision of the loop (one JSON object a line),
 * ``stages/``              per-stage checkpoints (``--resume`` continues there),
 * ``hierarchy/``           the learned hierarchy and extractors (checkpoint),
-* ``learning_curve.png``   extrinsic score against frames (log x, as the paper),
+* ``learning_curve.png``   the loop's score per added level and the final test score
+                           against frames (log x, as the paper),
 * ``objects.png``          the discovered objects marked on sample frames,
 * ``policy.gif``           the final policy playing,
 * ``results.md``           a results table, ``results.json`` (shared schema).
@@ -35,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import matplotlib
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -157,26 +159,65 @@ def grade_extractors(env_name: str, env_overrides: tuple, result: loop.HyPEResul
 
 
 # ------------------------------------------------------------- artifacts
-def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str) -> None:
-    import matplotlib
+def curve_points(result: loop.HyPEResult) -> list[dict]:
+    """The loop's learning curve with what each point is: ``{"frames",
+    "score", "label"}``; the first point is random play, each later one the
+    best option of a level just added (its name)."""
+    added = [r["object"] for r in result.log if r.get("event") == "added"]
+    labels = ["random play"] + [f"+ {name}" for name in added]
+    return [{"frames": int(f), "score": float(v), "label": labels[i] if i < len(labels) else ""}
+            for i, (f, v) in enumerate(result.curve)]
 
+
+def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, config: loop.HyPEConfig | None = None,
+               test_score: float | None = None, test_label: str = "final test") -> None:
+    """Extrinsic score against all frames used (log x, as the paper's Fig. 5).
+
+    Left axis: the loop's own scoring after each addition, in its unit (per
+    ``score_steps`` steps with the "evaluation" stop rule, per capped episode
+    with "score"), random play first, the stop threshold, a named line where
+    each level was added. Right axis: the final test score (``ylabel``, e.g.
+    blocks per 5-ball game), a marker at the frames the loop used."""
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    curve = np.asarray(result.curve, float).reshape(-1, 2)
-    if len(curve):
-        ax.plot(np.maximum(curve[:, 0], 1), curve[:, 1], "o-", color="maroon", label="HyPE (best option)")
-    # Vertical lines at stage ends, as the paper's Fig. 5.
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    pts = curve_points(result)
+    if config is not None and config.stop_rule == "evaluation":
+        unit = f"per {config.score_steps} steps (causal-test rollouts)"
+    elif config is not None:
+        unit = f"per episode of <= {config.score_steps} steps"
+    else:
+        unit = ""
+    handles = []
+    if pts:
+        x = [max(p["frames"], 1) for p in pts]
+        handles += ax.plot(x[1:], [p["score"] for p in pts[1:]], "o-", color="#0072B2",
+                           label="HyPE, best option of each new level")
+        handles += ax.plot(x[:1], [pts[0]["score"]], "s", color="#999999", label="random play (from D)")
+        for p, xi in zip(pts[1:], x[1:]):
+            ax.annotate(p["label"], (xi, p["score"]), textcoords="offset points", xytext=(4, 6), fontsize=8)
+    if config is not None:
+        handles.append(ax.axhline(config.reward_threshold, color="#E69F00", lw=1, ls="--",
+                                  label=f"stop threshold {config.reward_threshold:g}"))
+    ax.set_ylabel(f"loop's score {unit}".strip())
+    # Where each level was learned (the paper's vertical lines), named.
     cum = np.cumsum([s["frames"] for s in result.stages])
     for s, c in zip(result.stages, cum):
-        if s["name"].startswith(("evaluate", "record", "random")) and c > 0:
-            ax.axvline(c, color="grey", lw=0.5, ls=":")
+        if s["name"].startswith("evaluate") and s["frames"] > 0:
+            ax.axvline(c, color="grey", lw=0.6, ls=":")
+            ax.text(c, ax.get_ylim()[1], s["name"].removeprefix("evaluate_"), rotation=90, va="top", ha="right",
+                    fontsize=7, color="grey")
+    if test_score is not None and np.isfinite(test_score):
+        ax2 = ax.twinx()
+        handles += ax2.plot([max(result.frames, 1)], [test_score], "*", ms=14, color="#D55E00",
+                            label=f"{test_label}: {test_score:.1f}")
+        ax2.set_ylabel(ylabel, color="#D55E00")
+        ax2.set_ylim(0, max(test_score * 1.15, 1e-6))
     ax.set_xscale("log")
-    ax.set_xlabel("frames (all env frames used)")
-    ax.set_ylabel(ylabel)
+    ax.set_xlabel("frames (every env frame any stage used)")
     ax.set_title(title)
-    ax.legend(loc="best")
+    ax.legend(handles=handles, loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -195,6 +236,18 @@ def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, path:
     pts = np.stack(pts, axis=1) if pts else np.full((len(frames), 1, 2), np.nan)
     marked = viz.overlay_points(frames, pts, radius=2)
     viz.frames_to_strip(marked, path, cols=min(num, 4), scale=3)
+
+
+def strict_json(obj: Any) -> Any:
+    """``obj`` with every non-finite float as None, so the JSON written is
+    standard (``NaN`` / ``Infinity`` are not JSON)."""
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.HyPEResult,
@@ -218,7 +271,7 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
         # Evaluation only (never read by the loop): learned objects vs ground truth.
         "grading": list(grading),
     }
-    (out / "results.json").write_text(json.dumps(res, indent=1))
+    (out / "results.json").write_text(json.dumps(strict_json(res), indent=1, allow_nan=False))
     lines = [
         f"# HyPE on {env_key} (seed {seed})",
         "",
@@ -270,7 +323,8 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     roll = rollouts.play(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
     viz.frames_to_gif(roll.rendered, out / "policy.gif")
     write_objects_picture(roll, result, out / "objects.png")
-    plot_curve(result, out / "learning_curve.png", title, score_metric)
+    plot_curve(result, out / "learning_curve.png", title, score_metric, config, test_score,
+               f"final test ({test_games} games)")
     grading = grade_extractors(config.env_name, config.env_overrides, result, k_grade, 500)
     res = write_results(out, method, env_key, args.seed, result, test_score, test_games, score_metric,
                         grading, time.perf_counter() - t0)

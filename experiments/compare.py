@@ -89,7 +89,7 @@ def load_results(dirs: Iterable[Path | str]) -> tuple[list[dict], list[str]]:
         for p in paths:
             try:
                 res = validate_results(json.loads(p.read_text()))
-            except (ValueError, OSError) as err:  # JSONDecodeError is a ValueError
+            except (ValueError, OSError, TypeError, KeyError) as err:  # JSONDecodeError is a ValueError
                 problems.append(f"{p}: {err}")
                 continue
             res = dict(res, _path=str(p))
@@ -272,8 +272,11 @@ def main(argv: list[str] | None = None) -> str:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
+    for p in problems:
+        print(f"warning: skipped {p}", file=sys.stderr)
     if not results:
-        print("no results.json found under " + ", ".join(map(str, args.runs)), file=sys.stderr)
+        print("no valid results.json found under " + ", ".join(map(str, args.runs)), file=sys.stderr)
+        raise SystemExit(1)
     return text
 
 

@@ -158,6 +158,21 @@ def test_compare_cli(tmp_path, capsys):
     assert "| Random | - | not reached in 100 (best 1.0) | 1.0 | 100 | Random |" in text
 
 
+def test_compare_skips_malformed_files_and_fails_when_nothing_is_found(tmp_path, capsys):
+    _write(tmp_path, "a", method="Random", env="breakout", frames=100, score=1.0, curve=[[100, 1.0]])
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "results.json").write_text('{"method": "x", "env": "breakout", "seed": 0, "frames": 1, '
+                                                   '"score": 1.0, "score_metric": "m", "curve": [["a", 1]]}')
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "results.json").write_text("{not json")
+    text = cmp.main(["--runs", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert "| Random |" in text and err.count("warning: skipped") == 2
+    with pytest.raises(SystemExit) as e:
+        cmp.main(["--runs", str(tmp_path / "junk")])
+    assert e.value.code == 1 and "no valid results.json" in capsys.readouterr().err
+
+
 def test_compare_groups_a_loop_run_by_iteration():
     st = lambda n, f: {"name": n, "frames": f, "wall_s": 0.0}
     res = {"levels": [{"name": "s0", "source": "actions", "target": "s0", "kind": "object"},

@@ -111,6 +111,18 @@ def test_bad_command_lines_name_the_problem(tmp_path, capsys, argv, match):
     assert match in err, err
 
 
+def test_results_json_is_strict_and_the_curve_says_what_each_point_is():
+    assert breakout.strict_json({"a": [1.0, float("nan")], "b": float("inf"), "c": "x"}) == {"a": [1.0, None], "b": None, "c": "x"}
+
+    class R:
+        curve = [[2000, 0.5], [9000, 3.0], [30000, 12.0]]
+        log = [{"event": "added", "object": "obj1"}, {"event": "added", "object": "obj2"}]
+
+    pts = breakout.curve_points(R())
+    assert [p["label"] for p in pts] == ["random play", "+ obj1", "+ obj2"]
+    assert [p["frames"] for p in pts] == [2000, 9000, 30000]
+
+
 def test_set_reaches_any_config_field(tmp_path, capsys):
     res = breakout.main(["--quick", "--out", str(tmp_path / "x"), "--print-config", "--frame-budget", "1234",
                          "--set", "evaluation.1.es.population_size=12", "--set", "proposal.1.rank=count",
