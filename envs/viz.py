@@ -18,16 +18,17 @@ from PIL import Image
 
 from envs import core
 
-# Distinguishable colours (RGB) for overlaid points, in order.
+# Colours (RGB) for overlaid points, in order: Okabe & Ito's colour-blind-safe
+# palette (black swapped for white: the frames are dark).
 PALETTE: tuple[tuple[int, int, int], ...] = (
-    (230, 25, 75),
-    (60, 180, 75),
-    (0, 130, 200),
-    (255, 225, 25),
-    (245, 130, 48),
-    (145, 30, 180),
-    (70, 240, 240),
-    (240, 50, 230),
+    (230, 159, 0),
+    (86, 180, 233),
+    (0, 158, 115),
+    (240, 228, 66),
+    (0, 114, 178),
+    (213, 94, 0),
+    (204, 121, 167),
+    (255, 255, 255),
 )
 
 

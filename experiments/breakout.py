@@ -14,7 +14,7 @@ decided by the paper's tests) and writes to the run directory:
 * ``learning_curve.png``   the loop's score per added level and the final test score
                            against frames (log x, as the paper),
 * ``objects.png``          the discovered objects marked on sample frames,
-* ``policy.gif``           the final policy playing,
+* ``policy.gif``           the final policy playing, the tracked objects marked,
 * ``results.md``           a results table, ``results.json`` (shared schema).
 
 Ground truth is used here, and only here, AFTER the loop: to grade the learned
@@ -223,19 +223,43 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, con
     plt.close(fig)
 
 
-def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, path: Path, num: int = 8) -> None:
-    """Discovered objects (learned extractors, or state slices) marked on
-    ``num`` frames of a recording with rendered frames (:func:`hypejax.rollouts.play`)."""
+def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, path: Path, num: int = 4) -> None:
+    """The discovered objects marked on ``num`` frames of a recording with
+    rendered frames (:func:`hypejax.rollouts.play`), with a legend (name and
+    the source it was discovered from, in a colour-blind-safe palette), and,
+    for each learned extractor, its heatmap on the first of those frames
+    (:func:`hypejax.perception.heatmap`: what lights it up, after masking)."""
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     every = max(1, len(roll.rendered) // num)
-    frames = roll.rendered[::every][:num]
-    obs = roll.obs[::every][:num]
-    pts = []
-    for o in result.objects:
-        p = o["perception"]
-        pts.append(perception.positions(p, obs))
-    pts = np.stack(pts, axis=1) if pts else np.full((len(frames), 1, 2), np.nan)
-    marked = viz.overlay_points(frames, pts, radius=2)
-    viz.frames_to_strip(marked, path, cols=min(num, 4), scale=3)
+    frames, obs = roll.rendered[::every][:num], roll.obs[::every][:num]
+    objects = result.objects
+    learned = [o for o in objects if o["perception"].kind == "extractor"]
+    rows = 2 if learned else 1
+    cols = max(len(frames), len(learned), 1)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.4 * cols, 2.6 * rows), squeeze=False)
+    colours = [tuple(c / 255 for c in viz.PALETTE[i % len(viz.PALETTE)]) for i in range(len(objects))]
+    pts = [perception.positions(o["perception"], obs) for o in objects]
+    for j, ax in enumerate(axes[0]):
+        ax.axis("off")
+        if j >= len(frames):
+            continue
+        ax.imshow(viz.to_uint8_frames(frames[j:j + 1])[0])
+        for o, p, c in zip(objects, pts, colours):
+            ax.plot(p[j, 1], p[j, 0], "+", ms=12, mew=2, color=c, label=f"{o['name']} (from {o['source']})")
+        ax.set_title(f"frame {j * every}", fontsize=8)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    for j, ax in enumerate(axes[1] if rows == 2 else []):
+        ax.axis("off")
+        if j < len(learned):
+            ax.imshow(perception.heatmap(learned[j]["perception"], obs[:1])[0], cmap="viridis")
+            ax.set_title(f"heatmap of {learned[j]['name']}", fontsize=8)
+    fig.tight_layout(rect=(0, 0.08 if objects else 0, 1, 1))
+    if objects:
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(objects), 4), fontsize=8, frameon=False)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def strict_json(obj: Any) -> Any:
@@ -321,7 +345,10 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     else:
         test_score = float(rollouts.score_options(env, env_params, k_test, h, test_games, test_steps, random_policy=True)[0])
     roll = rollouts.play(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
-    viz.frames_to_gif(roll.rendered, out / "policy.gif")
+    # The tracked objects marked on every frame (colours as in objects.png).
+    tracked = [perception.positions(o["perception"], roll.obs) for o in result.objects]
+    shown = viz.overlay_points(roll.rendered, np.stack(tracked, axis=1)) if tracked else roll.rendered
+    viz.frames_to_gif(shown, out / "policy.gif")
     write_objects_picture(roll, result, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric, config, test_score,
                f"final test ({test_games} games)")

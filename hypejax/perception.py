@@ -35,6 +35,7 @@ __all__ = [
     "locate",
     "MaskedExtractor",
     "positions",
+    "heatmap",
 ]
 
 PERCEPTION_KINDS = ("state", "extractor", "action")
@@ -173,3 +174,26 @@ def positions(perception: Perception, obs: Any, chunk: int = 256) -> np.ndarray:
 @jax.jit
 def _positions_jit(p: Perception, xs: jax.Array) -> jax.Array:
     return jax.lax.map(lambda xc: jax.vmap(lambda o: locate(p, o, jnp.int32(0)))(xc), xs)
+
+
+def heatmap(perception: Perception, frames: Any) -> np.ndarray:
+    """What a learned extractor sees: float32[T, h, w] heatmaps (the CNN's
+    output before the readout) of ``frames``
+    [T, H, W], after the masking a :class:`MaskedExtractor` applies. For a
+    picture of what lights the extractor up (e.g. the ball CNN on the paddle
+    before the paddle is masked)."""
+    fn = perception.extractor
+    if perception.kind != "extractor" or not isinstance(fn, (MaskedExtractor, ExtractorFn)):
+        raise ValueError("heatmap() needs a perception learned by discovery (a MaskedExtractor or ExtractorFn), "
+                         f"got kind {perception.kind!r} with extractor {type(fn).__name__}")
+    frames = jnp.asarray(frames)
+    config = fn.config if fn.config is not None else ex.ExtractorConfig()
+    params = perception.params
+    if isinstance(fn, MaskedExtractor):
+        if fn.masks:
+            pts = jnp.stack([jnp.asarray(positions(learned(m, params["masks"][str(i)]), frames))
+                             for i, m in enumerate(fn.masks)], axis=1)
+            frames = ex.mask_objects(frames, pts, tuple(fn.mask_size), params["background"])
+        params = params["net"]
+    return np.asarray(ex.heatmaps(params, ex.preprocess(frames, config), config), np.float32)
+

@@ -66,3 +66,27 @@ def test_bad_input(breakout):
         rollouts.record(env, params, jax.random.PRNGKey(0), 10, h, 0.5)
     with pytest.raises(ValueError, match="hold_dist"):
         rollouts.record(env, params, jax.random.PRNGKey(0), 10, h, 9.0, hold_dist="poisson")
+
+
+def test_heatmap_of_a_learned_perception(breakout):
+    from hypejax import extractors as ex
+    from hypejax import perception as pe
+
+    env, params = breakout
+    d = rollouts.record(env, params, jax.random.PRNGKey(0), 8, hierarchy.hierarchy(env.num_actions), 9.0)
+    cfg = ex.ExtractorConfig()
+    net = ex.init_extractor(jax.random.PRNGKey(1), cfg)
+    plain = pe.from_extractor(net, cfg)
+    hm = pe.heatmap(plain, d.obs)
+    assert hm.ndim == 3 and hm.shape[0] == 8 and hm.dtype == np.float32
+    np.testing.assert_allclose(hm, np.asarray(ex.heatmaps(net, ex.preprocess(d.obs, cfg), cfg)), rtol=1e-6)
+    # Masked: the first object's box is painted with the background first.
+    bg = ex.background_frame(d.obs)
+    masked = pe.learned(pe.MaskedExtractor(cfg, (plain.extractor,), (3, 9)),
+                        {"net": net, "masks": {"0": net}, "background": bg})
+    pts = pe.positions(plain, d.obs)
+    painted = ex.mask_objects(d.obs, pts[:, None], (3, 9), bg)
+    np.testing.assert_allclose(pe.heatmap(masked, d.obs),
+                               np.asarray(ex.heatmaps(net, ex.preprocess(painted, cfg), cfg)), rtol=1e-6)
+    with pytest.raises(ValueError, match="learned by discovery"):
+        pe.heatmap(pe.state_slice(0), d.obs)
