@@ -66,11 +66,13 @@ def test_causal_test_jit_equals_eager():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+# XLA on the CPU flushes subnormal floats to zero, numpy does not: a subnormal
+# threshold would compare differently in the two (and means nothing as eps).
 @settings(max_examples=40, deadline=None)
 @given(
-    st.lists(st.floats(-10, 10, width=32), min_size=1, max_size=8),
-    st.floats(-1, 1, width=32),
-    st.floats(-1, 1, width=32),
+    st.lists(st.floats(-10, 10, width=32, allow_subnormal=False), min_size=1, max_size=8),
+    st.floats(-1, 1, width=32, allow_subnormal=False),
+    st.floats(-1, 1, width=32, allow_subnormal=False),
 )
 def test_causal_test_invariants(learned, shift, eps):
     learned = np.asarray(learned, np.float32)
