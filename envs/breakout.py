@@ -87,7 +87,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.core import Box, Environment
+from envs.core import Box, Environment, check_count
 
 # ------------------------------------------------------------------ geometry
 SCREEN = 84
@@ -161,6 +161,11 @@ class EnvParams:
 
     max_steps_in_episode: int = struct.field(pytree_node=False, default=20_000)
     num_balls: int = struct.field(pytree_node=False, default=5)
+
+    def __post_init__(self) -> None:
+        # 0 steps would truncate every step, 0 balls end every game at once.
+        check_count("Breakout EnvParams", "max_steps_in_episode", self.max_steps_in_episode, 1)
+        check_count("Breakout EnvParams", "num_balls", self.num_balls, 1)
 
 
 @struct.dataclass

@@ -86,6 +86,16 @@ class EnvError(TypeError):
     """Raised at trace time for input an environment cannot accept."""
 
 
+def check_count(where: str, name: str, value: Any, minimum: int) -> None:
+    """Refuse a count field of env params that is not an int >= ``minimum``
+    (``where``: the params class, for the message). Traced or array values
+    (a params pytree under ``vmap``) are left to the env."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or isinstance(value, (float, np.floating)):
+        raise EnvError(f"{where}.{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})")
+    if isinstance(value, (int, np.integer)) and value < minimum:
+        raise EnvError(f"{where}.{name} must be an int >= {minimum}, got {value}")
+
+
 def check_action(action: Any, env_name: str) -> jax.Array:
     # Checked on the abstract value, so it works on tracers too.
     shape = jnp.shape(action)

@@ -112,7 +112,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.core import Box, Environment
+from envs.core import Box, Environment, check_count
 
 SCREEN = 84
 GRIPPER_SIZE = 8
@@ -142,6 +142,11 @@ class EnvParams:
 
     max_steps_in_episode: int = 300
     sub_steps: int = struct.field(pytree_node=False, default=3)
+
+    def __post_init__(self) -> None:
+        # 0 sub-steps never move the gripper; 0 steps truncate every step.
+        check_count("Pusher EnvParams", "max_steps_in_episode", self.max_steps_in_episode, 1)
+        check_count("Pusher EnvParams", "sub_steps", self.sub_steps, 1)
 
 
 @struct.dataclass

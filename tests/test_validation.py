@@ -46,3 +46,26 @@ def test_import_hypejax_exposes_its_submodules():
     assert "stages" in dir(hypejax)
     with pytest.raises(AttributeError, match="no attribute"):
         hypejax.nonexistent
+
+
+@pytest.mark.parametrize("name,field,value", [
+    ("Breakout", "max_steps_in_episode", 0), ("Breakout", "num_balls", 0), ("Breakout", "num_balls", "5"),
+    ("Breakout-state", "max_steps_in_episode", -3), ("Pusher", "sub_steps", 0), ("Pusher", "max_steps_in_episode", 0),
+    ("Pusher-pixels", "sub_steps", 2.5),
+])
+def test_env_params_refuse_counts_that_would_silently_break_the_game(name, field, value):
+    import envs
+
+    with pytest.raises(envs.EnvError, match=f"EnvParams.{field}"):
+        envs.make(name, **{field: value})
+
+
+def test_traced_env_params_are_left_to_the_env():
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+
+    _, p = envs.make("Pusher")
+    batched = jax.vmap(lambda m: p.replace(max_steps_in_episode=m))(jnp.array([10, 20]))
+    assert batched.max_steps_in_episode.shape == (2,)
