@@ -223,9 +223,11 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, con
     plt.close(fig)
 
 
-def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, path: Path, num: int = 4) -> None:
-    """The discovered objects marked on ``num`` frames of a recording with
-    rendered frames (:func:`hypejax.rollouts.play`), with a legend (name and
+def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, tracked: list, path: Path,
+                          num: int = 4) -> None:
+    """The discovered objects (``tracked``: per object its positions f32[T, 2]
+    on ``roll``) marked on ``num`` frames of a recording with rendered frames
+    (:func:`hypejax.rollouts.play`), with a legend (name and
     the source it was discovered from, in a colour-blind-safe palette), and,
     for each learned extractor, its heatmap on the first of those frames
     (:func:`hypejax.perception.heatmap`: what lights it up, after masking)."""
@@ -240,7 +242,7 @@ def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, path:
     cols = max(len(frames), len(learned), 1)
     fig, axes = plt.subplots(rows, cols, figsize=(2.4 * cols, 2.6 * rows), squeeze=False)
     colours = [tuple(c / 255 for c in viz.PALETTE[i % len(viz.PALETTE)]) for i in range(len(objects))]
-    pts = [perception.positions(o["perception"], obs) for o in objects]
+    pts = [np.asarray(p)[::every][:num] for p in tracked]
     for j, ax in enumerate(axes[0]):
         ax.axis("off")
         if j >= len(frames):
@@ -349,7 +351,7 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     tracked = [perception.positions(o["perception"], roll.obs) for o in result.objects]
     shown = viz.overlay_points(roll.rendered, np.stack(tracked, axis=1)) if tracked else roll.rendered
     viz.frames_to_gif(shown, out / "policy.gif")
-    write_objects_picture(roll, result, out / "objects.png")
+    write_objects_picture(roll, result, tracked, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric, config, test_score,
                f"final test ({test_games} games)")
     grading = grade_extractors(config.env_name, config.env_overrides, result, k_grade, 500)

@@ -709,15 +709,20 @@ def discover_masked(
     *,
     done: jax.Array | None = None,
     mask_size: tuple[int, int] = (6, 11),
+    masked_positions: Any = None,
 ) -> tuple[DiscoveryResult, pe.Perception]:
     """:func:`discover` with the learned objects ``masked`` (their
     :class:`hypejax.perception.Perception` s) painted over (Sec. III.A), and
     the found object's perception: a :class:`hypejax.perception.MaskedExtractor`
     that paints them over at run time too, so it sees frames as in discovery.
-    ``frames`` [T, H, W]; ``source`` as in :func:`discover`."""
+    ``frames`` [T, H, W]; ``source`` as in :func:`discover`;
+    ``masked_positions``: their positions on ``frames`` (f32[T, 2] each) when
+    the caller has them already, else located here."""
     frames = jnp.asarray(frames)
     bg = ex.background_frame(frames)
-    pos = jnp.stack([jnp.asarray(pe.positions(p, frames)) for p in masked], axis=1) if masked else None
+    if masked_positions is None:
+        masked_positions = [pe.positions(p, frames) for p in masked]
+    pos = jnp.stack([jnp.asarray(x) for x in masked_positions], axis=1) if masked else None
     res = discover(frames, source, config, key, done=done, mask_positions=pos, mask_size=tuple(mask_size),
                    background=bg, verbose=False)
     fn = pe.MaskedExtractor(config=config.extractor, masks=tuple(p.extractor for p in masked),

@@ -222,9 +222,12 @@ def _discover_state(cfg, s, src_p, data, key) -> dict:
 def _discover_pixels(cfg, s, src_p, data, key) -> dict:
     """The CMA-ES search of a CNN (Eqs. 1, 4), the learned objects masked."""
     dconf = cfg.discovery_primitive if src_p.abstract else cfg.discovery_object
-    source = jnp.asarray(data.actions) if src_p.abstract else jnp.asarray(pe.positions(src_p, data.obs))
-    res, p = disc.discover_masked(data.obs, source, dconf, key, tuple(o.perception for o in s.objects),
-                                  done=jnp.asarray(data.done), mask_size=cfg.mask_size)
+    # Every learned object is masked, the source among them: locate each once.
+    masked = tuple(o.perception for o in s.objects)
+    pos = [pe.positions(p, data.obs) for p in masked]
+    source = jnp.asarray(data.actions) if src_p.abstract else jnp.asarray(pos[s.source - 1])
+    res, p = disc.discover_masked(data.obs, source, dconf, key, masked, done=jnp.asarray(data.done),
+                                  mask_size=cfg.mask_size, masked_positions=pos)
     return {"found": bool(res.found), "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": f"obj{len(s.objects) + 1}",
             "perception": p, "extra": {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}}
 
