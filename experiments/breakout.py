@@ -278,7 +278,7 @@ def strict_json(obj: Any) -> Any:
 
 def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.HyPEResult,
                   test_score: float, test_games: int, score_metric: str, grading: list[dict],
-                  wall_s: float) -> dict:
+                  wall_s: float, test: dict | None = None) -> dict:
     res = {
         "method": method,
         "env": env_key,
@@ -286,6 +286,8 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
         "frames": int(result.frames),
         "score": float(test_score),
         "score_metric": score_metric,
+        # How the test score was measured (hypejax.load_policy reads option and greedy).
+        "test": dict(test or {}, games=int(test_games)),
         "curve": [[int(f), float(s)] for f, s in result.curve],
         "stages": [{"name": s["name"], "frames": int(s["frames"]), "wall_s": float(s["wall_s"])} for s in result.stages],
         "levels": [dict(l, num_options=int(lvl.num_options),
@@ -355,8 +357,10 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     plot_curve(result, out / "learning_curve.png", title, score_metric, config, test_score,
                f"final test ({test_games} games)")
     grading = grade_extractors(config.env_name, config.env_overrides, result, k_grade, 500)
+    test = {"option": int(opt), "greedy": bool(config.score_greedy), "steps": int(test_steps),
+            "key": np.asarray(k_test).tolist(), "random_policy": not h.depth}
     res = write_results(out, method, env_key, args.seed, result, test_score, test_games, score_metric,
-                        grading, time.perf_counter() - t0)
+                        grading, time.perf_counter() - t0, test)
     if not args.quiet:
         print(f"[{env_key}] {result.reason or 'stopped'}: {result.frames} frames, test score {test_score:.3f} "
               f"({score_metric}); wrote {out}/results.md, results.json, learning_curve.png, objects.png, policy.gif",

@@ -9,19 +9,25 @@ import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "changepoints", "checkpoint", "data", "discovery", "es_policy", "evaluation", "extractors", "hierarchy",
+_SUBMODULES = (
+    "agent", "changepoints", "checkpoint", "data", "discovery", "es_policy", "evaluation", "extractors", "hierarchy",
     "initializers", "interactions", "loop", "networks", "option_env", "perception", "ppo", "presets",
-    "proposal", "rewards", "rollouts", "runs", "stages", "sweep",
-]
+    "progress", "proposal", "rewards", "rollouts", "runs", "stages", "sweep",
+)
+__all__ = ["load_policy", *_SUBMODULES]
+
+
+def load_policy(run_dir, option=None, greedy=None):
+    """The policy a run left in ``run_dir``: :func:`hypejax.agent.load_policy`."""
+    return importlib.import_module("hypejax.agent").load_policy(run_dir, option, greedy)
 
 
 def __getattr__(name: str):
     # PEP 562: a submodule on first attribute access.
-    if name in __all__:
+    if name in _SUBMODULES:
         return importlib.import_module(f"hypejax.{name}")
     raise AttributeError(f"module 'hypejax' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+    return sorted(set(globals()) | set(__all__))

@@ -72,6 +72,7 @@ from hypejax import changepoints as cp
 from hypejax import extractors as ex
 from hypejax import interactions as ia
 from hypejax import perception as pe
+from hypejax import progress
 
 __all__ = [
     "DiscoveryConfig",
@@ -625,6 +626,8 @@ def discover(
             hist_f1.append(f1_np[i])
             hist_mean.append(fit_np.mean())
             total_gen += 1
+            progress.emit(f"discovery run {run} generation", g + 1, config.generations, best_loss=fit_np[i],
+                          f1=f1_np[i])
             if verbose:
                 print(
                     f"[discover] run {run} gen {g + 1}/{config.generations}: best loss {fit_np[i]:+.3f} "

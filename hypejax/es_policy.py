@@ -33,6 +33,8 @@ import numpy as np
 from evosax.algorithms import CMA_ES
 from flax import struct
 
+from hypejax import progress
+
 __all__ = ["ESConfig", "ESOutput", "PolicyMLP", "make_es_train", "make_evaluate"]
 
 
@@ -261,7 +263,8 @@ def make_es_train(
             keys = jax.random.split(key, cfg.population_size)
             return jax.vmap(rollouts)(keys, pop)
 
-        def generation(carry, key):
+        def generation(carry, xs):
+            key, g = xs
             es_state0, best0, best_fit0, used = carry
             es_state, best_params, best_fit = es_state0, best0, best_fit0
             active = (used < cfg.max_frames) if cfg.max_frames else jnp.bool_(True)
@@ -304,17 +307,20 @@ def make_es_train(
                 "active": active,
                 "finite": finite | ~active,
             }
+            progress.tick("es generation", g, cfg.num_generations, best_fitness=best_fit,
+                          mean_fitness=metrics["mean_fitness"])
             return (es_state, best_params, best_fit, used + experienced), metrics
 
         carry = (es_state, params0, jnp.float32(-jnp.inf), jnp.int32(0))
         keys = jax.random.split(k_gens, cfg.num_generations)
         if not cfg.max_frames:
-            (es_state, best_params, best_fit, _), metrics = jax.lax.scan(generation, carry, keys)
+            (es_state, best_params, best_fit, _), metrics = jax.lax.scan(
+                generation, carry, (keys, jnp.arange(cfg.num_generations, dtype=jnp.int32)))
         else:
             # A while loop stops computing at the budget (a scan would still
             # simulate the remaining generations only to discard them).
             G = cfg.num_generations
-            shapes = jax.eval_shape(generation, carry, keys[0])[1]
+            shapes = jax.eval_shape(generation, carry, (keys[0], jnp.int32(0)))[1]
             ms0 = jax.tree.map(lambda x: jnp.zeros((G,) + x.shape, x.dtype), shapes)
 
             def cond(c):
@@ -323,7 +329,7 @@ def make_es_train(
 
             def body(c):
                 g, carry, ms = c
-                carry, m = generation(carry, keys[g])
+                carry, m = generation(carry, (keys[g], g))
                 return g + 1, carry, jax.tree.map(lambda a, x: a.at[g].set(x), ms, m)
 
             g_end, (es_state, best_params, best_fit, _), ms = jax.lax.while_loop(

@@ -38,7 +38,7 @@ import dataclasses
 import hashlib
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,11 +50,11 @@ from hypejax import discovery as disc
 from hypejax import evaluation as ev
 from hypejax import hierarchy as hi
 from hypejax import proposal as prop
-from hypejax import rollouts, runs
+from hypejax import progress, rollouts, runs
 from hypejax.stages import (Context, Events, LoopState, Stage, discover, evaluate, finish, propose,
                             propose_reward, random_data, record_data)
 
-__all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "PERCEPTIONS",
+__all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "LoadedRun", "PERCEPTIONS",
            "STOP_RULES", "LOG_NAME"]
 
 PERCEPTIONS = ("pixels", "state")
@@ -277,6 +277,7 @@ def run(
     resume: bool = False,
     verbose: bool = True,
     progress_fn: Callable[[int, str, int], None] | None = None,
+    progress_every_s: float = 5.0,
 ) -> HyPEResult:
     """Run (or resume) the HyPE loop.
 
@@ -294,6 +295,8 @@ def run(
         verbose: print a progress line per decision (``[hype NN] ...``).
         progress_fn: called with ``(stage index, line, frames so far)`` for
             every progress line (in addition to printing when ``verbose``).
+        progress_every_s: inside long stages (CMA-ES generations, PPO
+            updates) a progress line at most this often (seconds).
     """
     if not isinstance(config, HyPEConfig):
         raise TypeError(f"config must be a HyPEConfig, got {type(config).__name__}")
@@ -316,12 +319,27 @@ def run(
     key = jnp.asarray(key)
     meta = {"config_hash": config_hash(config), "env": env.name + ("" if config.perception == "pixels" else "-state"),
             "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key).tolist()}
+    # Not the run's identity, but what a reader of the hierarchy needs to remake the env.
+    meta.update(env_name=env_name_or_env if isinstance(env_name_or_env, str) else env.name,
+                env_overrides=[[k, v] for k, v in config.env_overrides], perception=config.perception)
     rd = runs.RunDir(run_dir, meta, verbose, progress_fn)
     state = _resume(rd) if resume else None
     if state is None:
         rd.clear()
         state = LoopState(hierarchy=hi.hierarchy(env.num_actions))
         rd.emit(0, [("start", {"config_hash": meta["config_hash"], "env": meta["env"], "perception": config.perception})])
+    ran, now = 0, [state]
+    # Long stages report per generation / update; a line every few seconds.
+    sink = progress.Throttle(lambda text: rd.say(now[0].stage, text, now[0].frames), every_s=progress_every_s)
+    with progress.to(sink):
+        state = _stages(ctx, config, key, rd, state, now)
+    rd.save_final(state.stage, {"state": dataclasses.replace(state, data=()), "new_data": None})
+    return result_of(state, rd.log)
+
+
+def _stages(ctx: Context, config: HyPEConfig, key: jax.Array, rd: runs.RunDir, state: LoopState,
+            now: list) -> LoopState:
+    """Algorithm 1's stages until it stops, the budget or ``max_stages``."""
     ran = 0
     while (nxt := next_stage(state)) is not None:
         if config.max_stages is not None and ran >= config.max_stages:
@@ -335,16 +353,17 @@ def run(
             rd.emit(state.stage, out, state.frames)
             break
         t0, before, chunks = time.perf_counter(), state.frames, len(state.data)
+        now[0] = state
         state, out = stage(ctx, state, jax.random.fold_in(key, state.stage))
         rd.emit(state.stage, out, state.frames)
         stage_id, new = f"{state.stage:02d}_{name}", state.data[-1] if len(state.data) > chunks else None
+        rd.save_curves(stage_id, out.curves)
         record = {"name": name, "frames": state.frames - before, "wall_s": round(time.perf_counter() - t0, 3)}
         state = dataclasses.replace(state, stage=state.stage + 1, stages=state.stages + (record,),
                                     data_stages=state.data_stages + ((stage_id,) if new is not None else ()))
         # D's chunks are stored once, in the stage that recorded them.
         rd.save(stage_id, state.stage - 1, {"state": dataclasses.replace(state, data=()), "new_data": new})
-    rd.save_final(state.stage, {"state": dataclasses.replace(state, data=()), "new_data": None})
-    return result_of(state, rd.log)
+    return state
 
 
 def _resume(rd: runs.RunDir) -> LoopState | None:
@@ -373,13 +392,28 @@ def _checked_state(tree: Any, path: Path) -> LoopState:
     return tree["state"]
 
 
-def load_hierarchy(run_dir: str | Path) -> tuple[hi.Hierarchy, list[dict]]:
+class LoadedRun(NamedTuple):
+    """What :func:`load_hierarchy` reads: the hierarchy, the learned objects
+    (as in :class:`HyPEResult`), the ``envs.make`` name and overrides of the
+    env it was learned on, and the config's ``perception``."""
+
+    hierarchy: hi.Hierarchy
+    objects: list
+    env: str
+    env_overrides: tuple
+    perception: str
+
+
+def load_hierarchy(run_dir: str | Path) -> LoadedRun:
     """The hierarchy a run left in ``run_dir/hierarchy`` (written by :func:`run`
-    after every call): ``(hierarchy, objects)``, ``objects`` as in
-    :class:`HyPEResult`. Raises ``CheckpointError`` on a missing or corrupted one."""
+    after every call), with its objects and env (:class:`LoadedRun`; well
+    under a second: nothing is compiled). Raises ``CheckpointError`` on a
+    missing or corrupted one."""
     d = Path(run_dir) / "hierarchy"
     if not d.exists():
         raise checkpoint.CheckpointError(f"no hierarchy checkpoint in {run_dir} (expected {d})")
-    tree, _ = checkpoint.load_tree(d)
+    tree, meta = checkpoint.load_tree(d)
     r = result_of(_checked_state(tree, d), [])
-    return r.hierarchy, r.objects
+    env = str(meta.get("env_name", str(meta.get("env", "")).removesuffix("-state")))
+    overrides = tuple((str(k), v) for k, v in meta.get("env_overrides", ()))
+    return LoadedRun(r.hierarchy, r.objects, env, overrides, str(meta.get("perception", "")))

@@ -37,6 +37,8 @@ import numpy as np
 import optax
 from flax import struct
 
+from hypejax import progress
+
 __all__ = [
     "PPOConfig",
     "PPOHParams",
@@ -524,6 +526,8 @@ def make_train(
                 "env_steps": ((i + 1) * cfg.batch_size).astype(jnp.int32),
                 "finite": fin.all(),
             }
+            progress.tick("ppo update", i, cfg.num_updates, mean_return=metrics["mean_return"],
+                          entropy=metrics["entropy"])
             return (params, opt_state, ro.runner), metrics
 
         xs = (jax.random.split(key, cfg.num_updates), jnp.arange(cfg.num_updates))

@@ -1,6 +1,9 @@
 """A run directory: the decision log, progress lines and per-stage checkpoints.
 
     run_dir/metrics.jsonl      one JSON object per decision (``{"stage", "event", ...}``)
+    run_dir/curves/NN_name.npz inner learning curves of stage NN (``"discovery/best_loss"``
+                               per CMA-ES generation, ``"evaluation/mean_return"`` per PPO
+                               update, ``"evaluation/best_fitness"`` [K, generations], ...)
     run_dir/stages/NN_name/    the state after stage NN (:func:`hypejax.checkpoint.save_tree`)
     run_dir/hierarchy/         the last state of a call (what :func:`hypejax.loop.load_hierarchy` reads)
 
@@ -14,6 +17,7 @@ Names read back from a checkpoint are confined to the run directory.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 from typing import Any, Callable
@@ -86,8 +90,19 @@ class RunDir:
         """Forget an earlier run in this directory (a fresh start)."""
         if self.path is not None:
             shutil.rmtree(self.stages, ignore_errors=True)
+            shutil.rmtree(self.path / "curves", ignore_errors=True)
             (self.path / LOG_NAME).unlink(missing_ok=True)
         self.log = []
+
+    def save_curves(self, name: str, curves: dict) -> None:
+        """``curves/name.npz`` (atomic; nothing when ``curves`` is empty)."""
+        if self.path is None or not curves:
+            return
+        d = self.path / "curves"
+        d.mkdir(exist_ok=True)
+        tmp = checkpoint.confine(d, f".{name}.tmp.npz")
+        np.savez(tmp, **curves)
+        os.replace(tmp, checkpoint.confine(d, f"{name}.npz"))
 
     def save(self, name: str, index: int, tree: Any) -> None:
         """The checkpoint of stage ``index`` as ``stages/name`` (atomic)."""

@@ -140,7 +140,16 @@ class Context:
 
 class Events(list):
     """A stage's decisions, in order: ``(event, fields)`` logged to
-    ``metrics.jsonl``, ``(None, text)`` progress lines."""
+    ``metrics.jsonl``, ``(None, text)`` progress lines; and ``curves``, the
+    inner learning curves (``"name/metric"`` -> array, per generation or
+    update) written to ``run_dir/curves/NN_stage.npz``."""
+
+    def __init__(self, *args: Any):
+        super().__init__(*args)
+        self.curves: dict[str, np.ndarray] = {}
+
+    def curve(self, name: str, **arrays: Any) -> None:
+        self.curves.update({f"{name}/{k}": np.asarray(v) for k, v in arrays.items()})
 
     def log(self, event: str, **fields: Any) -> None:
         self.append((event, fields))
@@ -192,6 +201,7 @@ def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     data = rollouts.concatenate(s.data)
     res = (_discover_state if cfg.perception == "state" else _discover_pixels)(cfg, s, src_p, data, key)
     found, f1, eps, name = res["found"], res["f1"], res["eps_f1"], res["name"]
+    out.curve("discovery", **res.get("curves", {}))
     out.log("discovery", source=src_name, masked=[o.name for o in s.objects], f1=f1, eps_f1=eps, found=found,
             target=name, wall_s=round(time.perf_counter() - t0, 2), **res["extra"])
     out.say(f"discovery from {src_name}: F1 {f1:.3f} vs eps_F1 {eps:.3f} -> "
@@ -229,7 +239,8 @@ def _discover_pixels(cfg, s, src_p, data, key) -> dict:
     res, p = disc.discover_masked(data.obs, source, dconf, key, masked, done=jnp.asarray(data.done),
                                   mask_size=cfg.mask_size, masked_positions=pos)
     return {"found": bool(res.found), "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": f"obj{len(s.objects) + 1}",
-            "perception": p, "extra": {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}}
+            "perception": p, "extra": {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)},
+            "curves": {"best_loss": res.best_loss, "best_f1": res.best_f1, "mean_loss": res.mean_loss}}
 
 
 def _state_slices(s: LoopState) -> list[int]:
@@ -261,11 +272,11 @@ def propose(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Even
     hyps = prop.propose(None, tar, c, e, cfg.proposal_for(s.hierarchy.depth + 1), seed, valid=motion)
     if cfg.null_tol > 0 and not src_p.abstract and hyps.num:
         hyps = prop.drop_null(hyps, cfg.null_tol)
-    out.log("proposal", source=src_name, target=cand.name, num=hyps.num, means=np.asarray(hyps.means).round(3).tolist(),
-            eps=np.asarray(hyps.eps).round(3).tolist(), counts=np.asarray(hyps.counts).tolist(), reason=hyps.reason,
+    out.log("proposal", source=src_name, target=cand.name, num=hyps.num, means=_rounded(hyps.means, 3),
+            eps=_rounded(hyps.eps, 3), counts=np.asarray(hyps.counts).tolist(), reason=hyps.reason,
             diagnostics=dict(hyps.diagnostics))
     out.say(f"proposal {src_name} -> {cand.name}: {hyps.num} hypotheses "
-            + (str(np.asarray(hyps.means).round(2).tolist()) if hyps.num else f"({hyps.reason})"))
+            + (str(_rounded(hyps.means, 2)) if hyps.num else f"({hyps.reason})"))
     if hyps.num:
         return dataclasses.replace(s, candidate=dataclasses.replace(cand, hypotheses=hyps)), out
     out.log("abandon", source=src_name, target=cand.name, why=f"no hypotheses: {hyps.reason}")
@@ -288,9 +299,9 @@ def propose_reward(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopStat
         h = prop.propose_reward(a, pe.positions(p, data.obs), data.reward, cfg.reward_proposal, data.done)
         diag = dict(h.diagnostics)
         out.log("reward_proposal", source=newest.name, target=name, num=h.num,
-                means=np.asarray(h.means).round(3).tolist(), reason=h.reason, diagnostics=diag)
+                means=_rounded(h.means, 3), reason=h.reason, diagnostics=diag)
         out.say(f"reward proposal {newest.name} near {name}: {h.num} hypotheses "
-                + (str(np.asarray(h.means).round(2).tolist()) if h.num else f"({h.reason})"))
+                + (str(_rounded(h.means, 2)) if h.num else f"({h.reason})"))
         if h.num and (best is None or diag["f1"] > best[2]):
             best = (name, p, diag["f1"], h)
     if best is None:
@@ -345,6 +356,7 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     s = dataclasses.replace(s, iterations=s.iterations + 1)
     res = ev.learn_option_set(key, ctx.env, ctx.env_params, sub, src_p, cand.perception, cand.hypotheses, econf)
     frames, causal = int(res.frames), res.causal
+    out.curve("evaluation", **res.metrics)
     confirmed = bool(np.asarray(causal.confirmed))
     s = s.charge(name, frames)
     target = {"target": "reward", "partner": cand.partner} if reward else {"target": cand.name}
@@ -355,7 +367,7 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
             wall_s=round(time.perf_counter() - t0, 2))
     near = f" (near {cand.partner})" if reward else ""
     out.say(f"evaluation {cand.source} -> {target['target']}{near}: diff "
-            f"{np.asarray(causal.diff).round(4 if reward else 3).tolist()} -> "
+            f"{_rounded(causal.diff, 4 if reward else 3)} -> "
             f"{'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")
     if not confirmed:
         out.log("abandon", source=cand.source, target=target["target"], why="causal test failed (Eq. 8)")
@@ -407,10 +419,10 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
     s = dataclasses.replace(s, curve=s.curve + ((s.frames, best),))
     level = s.hierarchy.depth
     out.log("added", object=lvl.name, kind=lvl.kind, level=level, num_options=oset.num_options,
-            extrinsic_per_option=sc.round(4).tolist(), best=best, threshold=cfg.reward_threshold,
-            score_frames=score_frames, stop_rule=cfg.stop_rule, lower_bound_per_option=np.asarray(bound).round(4).tolist())
+            extrinsic_per_option=_rounded(sc, 4), best=best, threshold=cfg.reward_threshold,
+            score_frames=score_frames, stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4))
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
-            f"{sc.round(2).tolist()} (lower bound {np.asarray(bound).round(2).tolist()}) vs threshold {cfg.reward_threshold}")
+            f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
     if best_bound >= cfg.reward_threshold:
         what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
         return finish(s, out, f"option of {lvl.name} {what} {best_bound:.3f} >= {cfg.reward_threshold}", True)
@@ -444,6 +456,12 @@ def finish(s: LoopState, out: Events, reason: str, success: bool = False) -> Loo
     out.log("finished", reason=reason, success=success, frames=s.frames)
     out.say(f"finished: {reason} ({s.frames} frames)")
     return dataclasses.replace(s, finished=True, reason=reason, success=success)
+
+
+def _rounded(x: Any, digits: int) -> Any:
+    """``x`` as nested lists of floats rounded to ``digits`` (in float64, so a
+    float32 0.352 prints as 0.352, not 0.35199999809265137)."""
+    return np.round(np.asarray(x, np.float64), digits).tolist()
 
 
 def reward_lower_bound(total: Any, steps: Any, z: float) -> np.ndarray:

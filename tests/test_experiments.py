@@ -15,6 +15,8 @@ import pytest
 from PIL import Image
 
 from experiments import breakout, pusher
+import hypejax
+from tests.test_agent import check_test_score_reproduced
 
 SCHEMA = {"method": str, "env": str, "seed": int, "frames": int, "score": float, "score_metric": str, "curve": list}
 
@@ -55,6 +57,10 @@ def test_breakout_quick_partial(tmp_path):
     # The discovered object is graded against ground truth after the loop.
     if "obj1" in (out / "results.md").read_text():
         assert "Evaluation against ground truth" in (out / "results.md").read_text()
+    # The test score again, from the run directory alone (hypejax.load_policy).
+    check_test_score_reproduced(out)
+    with pytest.raises(ValueError, match="option must be an int in"):
+        hypejax.load_policy(out, option=7)
 
 
 def test_pusher_quick_partial_and_resume(tmp_path):
@@ -152,6 +158,7 @@ def test_quick_preset_to_the_end(tmp_path, mod, env_key, extra):
     recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert recs[-1]["event"] == "finished"
     assert res["frames"] <= 2 * 80_000
+    check_test_score_reproduced(out)
 
 
 @pytest.mark.slow

@@ -224,9 +224,22 @@ def test_pixel_loop_never_reads_ground_truth(monkeypatch, tmp_path):
 
 def test_load_hierarchy_of_a_run(short, tmp_path):
     d, r = short
-    h, objects = loop.load_hierarchy(d)
+    compiled = []
+    listener = lambda event, secs, **kw: (compiled.append(kw.get("fun_name", "?"))
+                                          if event.endswith("backend_compile_duration") else None)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        loaded = loop.load_hierarchy(d)  # shapes by eval_shape: nothing is compiled (it took ~10 s)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    # Array conversions compile (milliseconds); no network is initialised or applied.
+    assert not [n for n in compiled if any(w in n for w in ("init", "apply", "dot_general", "conv"))], compiled
+    h, objects = loaded.hierarchy, loaded.objects
     assert h.depth == r.hierarchy.depth and h.num_primitives == r.hierarchy.num_primitives
     assert [o["name"] for o in objects] == [o["name"] for o in r.objects]
+    assert (loaded.env, loaded.perception) == ("Pusher", "state")
+    env, _ = envs.make(loaded.env, **dict(loaded.env_overrides))
+    assert env.num_actions == h.num_primitives
     with pytest.raises(checkpoint.CheckpointError, match="no hierarchy"):
         loop.load_hierarchy(tmp_path)
 
@@ -234,7 +247,7 @@ def test_load_hierarchy_of_a_run(short, tmp_path):
 @pytest.mark.slow
 def test_load_hierarchy_restores_levels(uninterrupted):
     d, r = uninterrupted
-    h, objects = loop.load_hierarchy(d)
+    h, objects, *_ = loop.load_hierarchy(d)
     assert h.depth == r.hierarchy.depth == 1 and objects[0]["name"] == "s0"
     for a, b in zip(jax.tree.leaves(h), jax.tree.leaves(r.hierarchy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
