@@ -1,7 +1,7 @@
 """Baselines of the paper's comparisons (Sec. IV, Tables I and II), in the same framework.
 
 ``python -m experiments.baselines --env breakout|pusher --budget FRAMES [--methods ...]
-[--seeds N] [--quick] [--out DIR]``
+[--seeds LIST] [--quick] [--out DIR]``
 
 Methods (each returns a learning curve ``[[frames, score], ...]`` and a final
 test score, and writes one run directory ``OUT/<env>-<method>-s<seed>/`` with
@@ -61,6 +61,7 @@ from flax import struct
 
 import envs
 from envs.core import Box, Environment
+from experiments import cli
 from hypejax.es_policy import ESConfig, make_es_train
 from hypejax.networks import MLPPolicy
 from hypejax.ppo import PPOConfig, check_finite, make_train
@@ -541,15 +542,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--budget", type=int, default=None, help="learning frames per method")
     ap.add_argument("--methods", nargs="+", choices=sorted(METHODS),
                     default=["random", "cmaes", "ppo-state", "ppo-pixels"])
-    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--seeds", type=cli.seed_list, default=(0,), metavar="LIST",
+                    help="seeds, e.g. 0-4 or 0,3 (default: 0)")
     ap.add_argument("--quick", action="store_true", help="CPU smoke-test sizes")
     ap.add_argument("--out", type=Path, default=Path("runs/baselines"))
     ap.add_argument("--test-steps", type=int, default=None,
                     help="step cap of a game, in training and test (default: Breakout 20000, as "
                          "experiments.breakout's test; Pusher 5000, its episodes end at 300)")
     args = ap.parse_args(argv)
-    if args.seeds < 1:
-        ap.error("--seeds must be >= 1")
     if args.budget is not None and args.budget < 1:
         ap.error("--budget must be >= 1")
     if args.test_steps is not None and args.test_steps < 1:
@@ -560,7 +560,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.quick and args.test_steps:
         config = replace(config, test_steps=args.test_steps)
     results = []
-    for seed in range(args.seeds):
+    for seed in args.seeds:
         for method in args.methods:
             res = run_baseline(method, args.env, jax.random.PRNGKey(seed), config, seed)
             path = write_results(res, args.out / f"{args.env}-{method}-s{seed}")

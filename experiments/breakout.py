@@ -43,6 +43,8 @@ from tqdm.auto import tqdm
 import envs
 from envs import viz
 from hypejax import data as hdata
+from experiments import cli
+from experiments.cli import strict_json
 from hypejax import loop, perception, presets, rollouts
 
 ENV = "breakout"
@@ -53,25 +55,17 @@ class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpF
     pass
 
 
-def _count(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {v}")
-        return v
-
-    return parse
-
-
 def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     """The command line shared by the HyPE experiments (``env_key`` names the
     default run directory ``runs/<env_key>[-quick]-seed<N>``)."""
     ap = argparse.ArgumentParser(description=description, formatter_class=_Help)
     ap.add_argument("--quick", action="store_true", help="small budgets: a few minutes on a 2-core CPU")
-    ap.add_argument("--seed", type=int, default=0, help="base PRNG seed of the run")
+    seeds = ap.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=cli.count(0), default=0, help="base PRNG seed of the run")
+    seeds.add_argument("--seeds", type=cli.seed_list, default=None, metavar="LIST",
+                       help="run these seeds one after the other (e.g. 0-4 or 0,2,7), each into "
+                            "OUT/seed<N>, and write OUT/seeds.md, seeds.json and seeds.png over them "
+                            f"(default OUT: runs/{env_key}[-quick]-seeds)")
     ap.add_argument("--out", type=Path, default=None,
                     help=f"run directory (default: runs/{env_key}[-quick]-seed<N>)")
     mode = ap.add_mutually_exclusive_group()
@@ -81,9 +75,9 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
                     help="set a field of the preset, a dotted path into loop.HyPEConfig (an integer indexes a "
                          "tuple), e.g. --set evaluation.1.es.population_size=12; VALUE is a Python literal "
                          "(a bare word is a string); repeatable")
-    ap.add_argument("--max-stages", type=_count(0), default=None, help="stop after this many stages (resume later)")
-    ap.add_argument("--frame-budget", type=_count(1), default=None, help="the preset's frame budget instead")
-    ap.add_argument("--test-games", type=_count(1), default=None, help="games/episodes of the final test")
+    ap.add_argument("--max-stages", type=cli.count(0), default=None, help="stop after this many stages (resume later)")
+    ap.add_argument("--frame-budget", type=cli.count(1), default=None, help="the preset's frame budget instead")
+    ap.add_argument("--test-games", type=cli.count(1), default=None, help="games/episodes of the final test")
     ap.add_argument("--print-config", action="store_true", help="print the config the run would use and exit")
     ap.add_argument("--quiet", action="store_true", help="no progress on the terminal (metrics.jsonl is still written)")
     return ap
@@ -112,13 +106,23 @@ def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: st
         config = presets.overlay(config, changes)
     except (KeyError, ValueError, TypeError) as e:
         ap.error(f"--set: {e.args[0] if e.args else e}")
-    out = args.out if args.out is not None else Path("runs") / f"{env_key}{'-quick' if args.quick else ''}-seed{args.seed}"
+    base = Path("runs") / f"{env_key}{'-quick' if args.quick else ''}"
+    if args.seeds is None:
+        out = args.out if args.out is not None else base.with_name(f"{base.name}-seed{args.seed}")
+        _check_run_dir(ap, args, out)
+        return config, out
+    out = args.out if args.out is not None else base.with_name(f"{base.name}-seeds")
+    for seed in args.seeds:
+        _check_run_dir(ap, args, out / f"seed{seed}")
+    return config, out
+
+
+def _check_run_dir(ap: argparse.ArgumentParser, args: argparse.Namespace, out: Path) -> None:
     has_run = out.exists() and any(out.iterdir())
     if args.resume and not (out / "stages").is_dir():
         ap.error(f"--resume: {out} holds no run to resume (no stages/ folder)")
     if has_run and not (args.resume or args.overwrite):
         ap.error(f"{out} already holds files; pass --resume to continue its run or --overwrite to replace it")
-    return config, out
 
 
 def best_option(result: loop.HyPEResult) -> int:
@@ -169,6 +173,13 @@ def curve_points(result: loop.HyPEResult) -> list[dict]:
             for i, (f, v) in enumerate(result.curve)]
 
 
+def loop_unit(config: loop.HyPEConfig) -> str:
+    """The unit of the loop's own score (its learning curve)."""
+    if config.stop_rule == "evaluation":
+        return f"per {config.score_steps} steps (causal-test rollouts)"
+    return f"per episode of <= {config.score_steps} steps"
+
+
 def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, config: loop.HyPEConfig | None = None,
                test_score: float | None = None, test_label: str = "final test") -> None:
     """Extrinsic score against all frames used (log x, as the paper's Fig. 5).
@@ -183,12 +194,7 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, con
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     pts = curve_points(result)
-    if config is not None and config.stop_rule == "evaluation":
-        unit = f"per {config.score_steps} steps (causal-test rollouts)"
-    elif config is not None:
-        unit = f"per episode of <= {config.score_steps} steps"
-    else:
-        unit = ""
+    unit = loop_unit(config) if config is not None else ""
     handles = []
     if pts:
         x = [max(p["frames"], 1) for p in pts]
@@ -264,21 +270,9 @@ def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, track
     plt.close(fig)
 
 
-def strict_json(obj: Any) -> Any:
-    """``obj`` with every non-finite float as None, so the JSON written is
-    standard (``NaN`` / ``Infinity`` are not JSON)."""
-    if isinstance(obj, dict):
-        return {k: strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
 def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.HyPEResult,
                   test_score: float, test_games: int, score_metric: str, grading: list[dict],
-                  wall_s: float, test: dict | None = None) -> dict:
+                  wall_s: float, test: dict | None = None, curve_metric: str | None = None) -> dict:
     res = {
         "method": method,
         "env": env_key,
@@ -289,6 +283,8 @@ def write_results(out: Path, method: str, env_key: str, seed: int, result: loop.
         # How the test score was measured (hypejax.load_policy reads option and greedy).
         "test": dict(test or {}, games=int(test_games)),
         "curve": [[int(f), float(s)] for f, s in result.curve],
+        # The curve is the loop's own scoring, not the test metric (compare plots it apart).
+        "curve_metric": curve_metric or score_metric,
         "stages": [{"name": s["name"], "frames": int(s["frames"]), "wall_s": float(s["wall_s"])} for s in result.stages],
         "levels": [dict(l, num_options=int(lvl.num_options),
                         hypotheses=np.asarray(lvl.hypotheses.means).round(3).tolist())
@@ -360,12 +356,62 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     test = {"option": int(opt), "greedy": bool(config.score_greedy), "steps": int(test_steps),
             "key": np.asarray(k_test).tolist(), "random_policy": not h.depth}
     res = write_results(out, method, env_key, args.seed, result, test_score, test_games, score_metric,
-                        grading, time.perf_counter() - t0, test)
+                        grading, time.perf_counter() - t0, test, f"loop's score {loop_unit(config)}")
     if not args.quiet:
         print(f"[{env_key}] {result.reason or 'stopped'}: {result.frames} frames, test score {test_score:.3f} "
               f"({score_metric}); wrote {out}/results.md, results.json, learning_curve.png, objects.png, policy.gif",
               flush=True)
     return res
+
+
+def run_seeds(args, env_key: str, method: str, config: loop.HyPEConfig, score_metric: str,
+              test_games: int, test_steps: int, title: str, out: Path) -> dict:
+    """:func:`run_experiment` for ``--seed`` (into ``out``) or for each of
+    ``--seeds`` (into ``out/seed<N>``, then ``out/seeds.md``, ``seeds.json``
+    and ``seeds.png``: every seed's frames and test score, their median and
+    range). Returns the run's results, or ``{"runs": [...], **aggregate}``."""
+    if args.seeds is None:
+        return run_experiment(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
+    runs = []
+    for seed in args.seeds:
+        if not args.quiet:
+            print(f"[{env_key}] seed {seed} ({len(runs) + 1} of {len(args.seeds)}) -> {out / f'seed{seed}'}",
+                  flush=True)
+        one = argparse.Namespace(**dict(vars(args), seed=seed, seeds=None))
+        runs.append(run_experiment(one, env_key, method, config, score_metric, test_games, test_steps, title,
+                                   out / f"seed{seed}"))
+    agg = write_seed_table(out, runs, title)
+    if not args.quiet:
+        print(f"[{env_key}] {len(runs)} seeds: test score median {agg['score']['median']:.3f} "
+              f"[{agg['score']['min']:.3f}, {agg['score']['max']:.3f}], frames median {agg['frames']['median']:,.0f}; "
+              f"wrote {out}/seeds.md, seeds.json, seeds.png", flush=True)
+    return dict(agg, runs=runs)
+
+
+def write_seed_table(out: Path, runs: list[dict], title: str) -> dict:
+    """``out/seeds.md`` and ``seeds.json`` (per seed, then median and range of
+    frames and test score) and ``out/seeds.png`` (:func:`experiments.compare.plot_runs`)."""
+    from experiments import compare
+
+    def stats(vals):
+        a = np.asarray(vals, float)
+        return {"median": float(np.median(a)), "min": float(a.min()), "max": float(a.max())}
+
+    agg = {"method": runs[0]["method"], "env": runs[0]["env"], "score_metric": runs[0]["score_metric"],
+           "seeds": [r["seed"] for r in runs], "frames": stats([r["frames"] for r in runs]),
+           "score": stats([r["score"] for r in runs]), "finished": [bool(r["finished"]) for r in runs]}
+    lines = [f"# {title}: {len(runs)} seeds", "",
+             f"| seed | frames | test score ({agg['score_metric']}) | finished | reason |", "|---|---|---|---|---|"]
+    lines += [f"| {r['seed']} | {r['frames']:,} | {r['score']:.3f} | {r['finished']} | {r['reason'] or 'stopped by --max-stages'} |"
+              for r in runs]
+    f, sc = agg["frames"], agg["score"]
+    lines += [f"| median [min, max] | {f['median']:,.0f} [{f['min']:,.0f}, {f['max']:,.0f}] | "
+              f"{sc['median']:.3f} [{sc['min']:.3f}, {sc['max']:.3f}] | {sum(agg['finished'])}/{len(runs)} | |", ""]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "seeds.md").write_text("\n".join(lines))
+    (out / "seeds.json").write_text(json.dumps(strict_json(agg), indent=1, allow_nan=False))
+    compare.plot_runs(runs, out / "seeds.png", title=f"{title}: {len(runs)} seeds")
+    return agg
 
 
 class Progress:
@@ -402,7 +448,7 @@ def main(argv: list[str] | None = None) -> dict:
     games = args.test_games or (4 if args.quick else 20)
     steps = 1000 if args.quick else 20_000
     # A game ends after 5 balls or the preset's truncation limit.
-    return run_experiment(args, ENV, "HyPE", config, SCORE_METRIC, games, steps, "HyPE on Breakout (pixels)", out)
+    return run_seeds(args, ENV, "HyPE", config, SCORE_METRIC, games, steps, "HyPE on Breakout (pixels)", out)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Our results next to the paper's Tables I and II: ``python -m experiments.compare [--runs DIR ...] [--out FILE]``.
+"""Our results next to the paper's Tables I and II: ``python -m experiments.compare [--runs DIR ...] [--out FILE] [--plot FILE]``.
 
 Reads every ``results.json`` under the given run directories (recursively;
 default ``runs/``). Schema (shared by experiments/baselines.py and the HyPE
@@ -12,6 +12,9 @@ loop; one file per run directory)::
                            # Pusher success rate in [0, 1]
      "score_metric": str,
      "curve": [[frames, score], ...],   # train-time learning curve, frames non-decreasing
+     "curve_metric": str,  # optional: the curve's unit when it is not score_metric
+                           # (the HyPE loop's own scoring); such a curve is not
+                           # compared with the target, the test score is
      "stages": [{"name": str, "frames": int, "wall_s": float}, ...]}   # optional
 
 Table II (Breakout): frames to reach the paper's 244 blocks per game. Ours is
@@ -27,6 +30,14 @@ every stage since the previous addition, see :func:`iteration_frames`;
 otherwise a stage whose name contains "random", "gripper", "block" or
 "reward"; mean over runs), and the success rate; baselines are listed with their success rate and
 frames. Rows without data say "not run".
+
+Each (method, env, seed) counts once: of copies the finished run with the
+most frames is kept, and runs that did not finish (stopped by
+``--max-stages``) are left out; both are reported. ``--plot`` draws, per env,
+every method's score against frames (log x, as the paper's figures): the
+median and range over seeds of each baseline's curve, and each HyPE run's
+final test score (its curve is in the loop's own unit) with the median and
+range over seeds.
 """
 
 from __future__ import annotations
@@ -50,6 +61,7 @@ __all__ = [
     "breakout_table",
     "pusher_table",
     "compare",
+    "plot_runs",
 ]
 
 BREAKOUT_TARGET = 244.0
@@ -93,8 +105,27 @@ def load_results(dirs: Iterable[Path | str]) -> tuple[list[dict], list[str]]:
                 problems.append(f"{p}: {err}")
                 continue
             res = dict(res, _path=str(p))
+            if res.get("finished") is False:
+                problems.append(f"{p}: a partial run (it did not finish: {res.get('reason') or 'stopped early'}); left out")
+                continue
             results.append(res)
-    return results, problems
+    return _one_per_seed(results, problems), problems
+
+
+def _one_per_seed(results: list[dict], problems: list[str]) -> list[dict]:
+    """One result per (method, env, seed): the run with the most frames."""
+    by: dict[tuple, list[dict]] = {}
+    for r in results:
+        by.setdefault((r["method"], r["env"], r["seed"]), []).append(r)
+    out = []
+    for (method, env, seed), rs in by.items():
+        keep = max(rs, key=lambda r: r["frames"])
+        for r in rs:
+            if r is not keep:
+                problems.append(f"{r['_path']}: another run of {method} on {env} seed {seed}; "
+                                f"counted once ({keep['_path']})")
+        out.append(keep)
+    return sorted(out, key=lambda r: r["_path"])
 
 
 def frames_to_reach(curve: Sequence[Sequence[float]], target: float) -> int | None:
@@ -119,12 +150,18 @@ def _score(vals: list[float], pct: bool = False) -> str:
     return f"{a.mean():.1f}{unit} +- {a.std():.1f} (n={len(a)})"
 
 
+def _comparable_curve(r: dict) -> bool:
+    return r.get("curve_metric", r["score_metric"]) == r["score_metric"]
+
+
 def _reach(runs: list[dict], target: float) -> str:
-    hits = [frames_to_reach(r["curve"], target) for r in runs]
+    # A curve in another unit (the loop's scoring) is not the target's: its test score is.
+    hits = [frames_to_reach(r["curve"] if _comparable_curve(r) else [[r["frames"], r["score"]]], target)
+            for r in runs]
     ok = [h for h in hits if h is not None]
     if not ok:
-        best = max((s for r in runs for _, s in r["curve"] if s is not None and np.isfinite(s)),
-                   default=float("nan"))
+        best = max((s for r in runs for _, s in (r["curve"] if _comparable_curve(r) else [[0, r["score"]]])
+                    if s is not None and np.isfinite(s)), default=float("nan"))
         most = max(r["frames"] for r in runs)
         return f"not reached in {_int(most)} (best {best:.1f})"
     med = _int(float(np.median(ok)))
@@ -259,12 +296,67 @@ def compare(results: list[dict], problems: Sequence[str] = ()) -> str:
     return text
 
 
+def plot_runs(results: list[dict], path: Path | str, title: str | None = None) -> None:
+    """Score against frames (log x) per env: each method's median and range
+    over seeds (see the module doc); the paper's HyPE point on Breakout."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs.viz import PALETTE
+
+    envs_ = sorted({r["env"] for r in results})
+    if not envs_:
+        raise ValueError("plot_runs needs at least one result")
+    fig, axes = plt.subplots(1, len(envs_), figsize=(6.5 * len(envs_), 4.2), squeeze=False)
+    for ax, env in zip(axes[0], envs_):
+        by = _by_method(results, env)
+        for i, (method, runs) in enumerate(sorted(by.items())):
+            colour = tuple(c / 255 for c in PALETTE[i % len(PALETTE)])
+            n = len(runs)
+            curves = [np.asarray(r["curve"], float).reshape(-1, 2) for r in runs if _comparable_curve(r)]
+            curves = [c for c in curves if len(c)]
+            if curves:
+                lo = max(1.0, min(c[0, 0] for c in curves))
+                hi = max(c[-1, 0] for c in curves)
+                x = np.geomspace(lo, max(hi, lo * 1.0001), 200)
+                # Each run's score as a step function of frames (its last point before x).
+                ys = np.stack([np.where(x >= c[0, 0], c[np.clip(np.searchsorted(c[:, 0], x, "right") - 1, 0, None), 1],
+                                        np.nan) for c in curves])
+                with np.errstate(all="ignore"):
+                    med = np.nanmedian(ys, axis=0) if ys.shape[0] > 1 else ys[0]
+                ax.plot(x, med, color=colour, label=f"{method} (n={n}, median" + (" and range)" if n > 1 else ")"))
+                if len(curves) > 1:
+                    ax.fill_between(x, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=colour, alpha=0.2, lw=0)
+            else:
+                f = np.asarray([max(r["frames"], 1) for r in runs], float)
+                sc = np.asarray([r["score"] for r in runs], float)
+                ax.plot(f, sc, "o", color=colour, alpha=0.5, ms=4)
+                mf, ms = float(np.median(f)), float(np.median(sc))
+                ax.errorbar([mf], [ms], xerr=[[mf - f.min()], [f.max() - mf]], yerr=[[ms - sc.min()], [sc.max() - ms]],
+                            fmt="*", ms=12, color=colour, capsize=3,
+                            label=f"{method}: final test (n={n}; median, range{', each seed' if n > 1 else ''})")
+        if env == "breakout":
+            ax.plot([55_500], [BREAKOUT_TARGET], "X", color="black", ms=9, label="paper: HyPE 244 at 55.5k")
+        ax.set_xscale("log")
+        ax.set_xlabel("frames (every env frame used for learning)")
+        ax.set_ylabel(next(iter(by.values()))[0]["score_metric"])
+        ax.set_title(title or env)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> str:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", type=Path, default=[Path("runs")],
                     help="run directories (searched recursively for results.json)")
     ap.add_argument("--out", type=Path, default=None, help="also write the tables here")
+    ap.add_argument("--plot", type=Path, default=None, metavar="FILE",
+                    help="also draw score against frames over seeds (median and range) into FILE (.png)")
     args = ap.parse_args(argv)
     results, problems = load_results(args.runs)
     text = compare(results, problems)
@@ -277,6 +369,10 @@ def main(argv: list[str] | None = None) -> str:
     if not results:
         print("no valid results.json found under " + ", ".join(map(str, args.runs)), file=sys.stderr)
         raise SystemExit(1)
+    if args.plot is not None:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_runs(results, args.plot)
+        print(f"wrote {args.plot}")
     return text
 
 

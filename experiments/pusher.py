@@ -16,7 +16,7 @@ within the 300-step horizon) of the best top option, in [0, 1].
 
 from __future__ import annotations
 
-from experiments.breakout import configure, parser, run_experiment
+from experiments.breakout import configure, parser, run_seeds
 from hypejax import presets
 
 ENV = "pusher"
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> dict:
         return {"config": config}
     games = args.test_games or (8 if args.quick else 100)
     method = "HyPE" if args.perception == "state" else "HyPE-pixels"
-    return run_experiment(args, ENV, method, config, SCORE_METRIC, games, 300,
+    return run_seeds(args, ENV, method, config, SCORE_METRIC, games, 300,
                           f"HyPE on the pusher ({args.perception})", out)
 
 

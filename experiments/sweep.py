@@ -1,4 +1,4 @@
-"""PPO hyperparameter sweeps: ``python -m experiments.sweep [--stage STAGE] [--seeds N] [--quick] [--out DIR]``.
+"""PPO hyperparameter sweeps: ``python -m experiments.sweep [--stage STAGE] [--seeds LIST] [--quick] [--out DIR]``.
 
 Sweeps seeds x {lr, ent_coef, clip_eps} of PPO on one learning stage, all
 (setting, seed) runs in ONE compiled call (:func:`hypejax.sweep.sweep`,
@@ -12,11 +12,13 @@ Stages:
   the gripper (perfect perception), 5 hypotheses (stay and 3 px up, down,
   left, right per agent step), an ``OptionSetPolicy`` of 5 MLP heads. The
   return is the intrinsic reward of Eq. (6) per 300-step episode.
-* ``ppo-pusher`` (default): flat PPO on the Pusher state (0/1 reward, sparse).
-  (``gripper-option`` compiled for over 4 minutes on the shared 2-core
-  test machine, so it is not the default.)
+* ``ppo-pusher`` (the default): flat PPO on the Pusher state (0/1 reward,
+  sparse). (``gripper-option`` compiled for over 4 minutes on the shared
+  2-core test machine, so it is not the default.)
 * ``ppo-breakout-state``: flat PPO on the Breakout state (blocks hit).
-* ``ppo-cartpole``: flat PPO on gymnax CartPole-v1 (a sanity check).
+* ``ppo-cartpole`` (the default with ``--quick``): flat PPO on gymnax
+  CartPole-v1, whose short episodes show learning within a quick budget
+  (a pusher episode is longer than the whole quick budget).
 
 Writes to the run directory: ``sweep.md`` (Markdown table: final return mean
 and std over seeds per setting, best first), ``sweep.json`` (the rows and the
@@ -35,7 +37,9 @@ import jax
 import numpy as np
 
 import envs
+from experiments import cli
 from experiments.baselines import state_env
+from experiments.cli import strict_json
 from hypejax import sweep as sw
 from hypejax.hierarchy import hierarchy
 from hypejax.option_env import OptionEnv, OptionEnvConfig, OptionEnvParams
@@ -88,21 +92,23 @@ def default_config(quick: bool, timesteps: int | None = None) -> PPOConfig:
                      update_epochs=4, num_minibatches=4)
 
 
-def run_sweep(stage: str, config: PPOConfig, axes: dict[str, list[float]], seeds: int,
-              seed: int = 0) -> dict[str, Any]:
+def run_sweep(stage: str, config: PPOConfig, axes: dict[str, list[float]],
+              seeds: tuple[int, ...] | list[int]) -> dict[str, Any]:
     """Run the sweep; returns ``{"rows", "curves", "env_steps", "wall_s", ...}``.
 
     ``rows`` are :func:`hypejax.sweep.summarize` rows; ``curves[h]`` is the
     mean over seeds of ``mean_return`` per update of setting h (updates in
     which no episode finished are left out of the mean; NaN where no seed had
-    one); ``env_steps`` the per-update frame counts of one run.
+    one); ``env_steps`` the per-update frame counts of one run. Seed s
+    trains with ``PRNGKey(s)``.
     """
-    if seeds < 1:
-        raise ValueError(f"seeds must be >= 1, got {seeds}")
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds: give at least one seed")
     env, env_params, net = build_stage(stage)
     train = make_train(config, env, env_params, net)
     hp = sw.grid(config, **axes)
-    keys = jax.random.split(jax.random.PRNGKey(seed), seeds)
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
     t0 = time.perf_counter()
     out = sw.sweep(train, keys, hp)
     jax.block_until_ready(out)
@@ -149,28 +155,30 @@ def _plot(res: dict[str, Any], path: Path) -> None:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--stage", choices=STAGES, default="ppo-pusher")
-    ap.add_argument("--seeds", type=int, default=None, help="seeds per setting")
+    ap.add_argument("--stage", choices=STAGES, default=None,
+                    help="the learning stage swept (default: ppo-pusher; ppo-cartpole with --quick)")
+    ap.add_argument("--seeds", type=cli.seed_list, default=None, metavar="LIST",
+                    help="seeds of every setting, e.g. 0-3 or 0,5 (default: 0-3; 0,1 with --quick)")
     ap.add_argument("--timesteps", type=int, default=None, help="env steps per run")
     ap.add_argument("--quick", action="store_true", help="2x2 grid, tiny budget")
-    ap.add_argument("--out", type=Path, default=None, help="run directory")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=None, help="run directory (default: runs/sweep-<stage>)")
     args = ap.parse_args(argv)
-    seeds = args.seeds or (2 if args.quick else 4)
-    if seeds < 1:
-        ap.error("--seeds must be >= 1")
+    if args.timesteps is not None and args.timesteps < 1:
+        ap.error("--timesteps must be >= 1")
+    seeds = args.seeds or ((0, 1) if args.quick else (0, 1, 2, 3))
+    args.stage = args.stage or ("ppo-cartpole" if args.quick else "ppo-pusher")
     out_dir = args.out or Path("runs") / f"sweep-{args.stage}"
     out_dir.mkdir(parents=True, exist_ok=True)
     res = run_sweep(args.stage, default_config(args.quick, args.timesteps),
-                    default_grid(args.quick), seeds, args.seed)
+                    default_grid(args.quick), seeds)
     table = sw.to_markdown(res["rows"])
     head = (f"PPO sweep on `{args.stage}`: {res['runs']} runs ({len(res['rows'])} settings x "
-            f"{seeds} seeds) in one call on {res['devices']} device(s), "
+            f"{len(seeds)} seeds) in one call on {res['devices']} device(s), "
             f"{res['env_steps'][-1]} env steps per run, {res['wall_s']:.1f} s "
             "(compile included). Final return: episode-weighted mean over the "
             "last 5 updates, mean/std over seeds.\n\n")
     (out_dir / "sweep.md").write_text(head + table)
-    (out_dir / "sweep.json").write_text(json.dumps(res, indent=1, allow_nan=True))
+    (out_dir / "sweep.json").write_text(json.dumps(strict_json(res), indent=1, allow_nan=False))
     _plot(res, out_dir / "sweep.png")
     print(head + table)
     print(f"wrote {out_dir}/sweep.md, sweep.json, sweep.png")

@@ -186,3 +186,35 @@ def test_compare_groups_a_loop_run_by_iteration():
     assert cmp.iteration_frames({"stages": res["stages"]}) is None
     # A level whose evaluation stage is missing: not a loop run we can split.
     assert cmp.iteration_frames(dict(res, stages=res["stages"][:3])) is None
+
+
+def test_compare_counts_each_seed_once_and_leaves_partial_runs_out(tmp_path):
+    _write(tmp_path, "a", method="Base-CMAES", env="breakout", frames=60_000, score=250.0, curve=[[60_000, 250.0]])
+    _write(tmp_path, "a-copy", method="Base-CMAES", env="breakout", frames=30_000, score=1.0, curve=[[30_000, 1.0]])
+    _write(tmp_path, "p", method="HyPE", env="breakout", seed=1, frames=5_000, score=2.0, finished=False,
+           reason="")
+    results, problems = cmp.load_results([tmp_path])
+    assert [(r["method"], r["seed"], r["frames"]) for r in results] == [("Base-CMAES", 0, 60_000)]
+    assert any("a-copy" in p and "counted once" in p for p in problems)
+    assert any(p.startswith(str(tmp_path / "p")) and "partial run" in p for p in problems)
+    assert "| Base | 52,000 | 60,000 | 250.0 |" in cmp.breakout_table(results)
+
+
+def test_compare_reads_a_loop_curve_in_its_own_unit_by_the_test_score(tmp_path):
+    # The loop's curve (reward per 400 steps) never reaches 244; its test score does.
+    _write(tmp_path, "h0", method="HyPE", env="breakout", frames=40_000, score=260.0,
+           score_metric="blocks per 5-ball game", curve_metric="loop's score per 400 steps",
+           curve=[[1_500, 1.6], [40_000, 8.5]])
+    _write(tmp_path, "h1", method="HyPE", env="breakout", seed=1, frames=50_000, score=100.0,
+           score_metric="blocks per 5-ball game", curve_metric="loop's score per 400 steps",
+           curve=[[1_500, 1.6], [50_000, 5.5]])
+    _write(tmp_path, "b", method="PPO-pixels", env="breakout", frames=100_000, score=3.0,
+           score_metric="blocks per 5-ball game", curve=[[50_000, 1.0], [100_000, 3.5]])
+    _write(tmp_path, "b1", method="PPO-pixels", env="breakout", seed=1, frames=100_000, score=4.0,
+           score_metric="blocks per 5-ball game", curve=[[40_000, 2.0], [100_000, 4.5]])
+    results, _ = cmp.load_results([tmp_path])
+    assert "| HyPE | 55,500 | 40,000 (1/2 reached) |" in cmp.breakout_table(results)
+    png = tmp_path / "curves.png"
+    cmp.main(["--runs", str(tmp_path), "--plot", str(png)])
+    from PIL import Image
+    assert Image.open(png).size[0] > 300

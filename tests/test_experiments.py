@@ -57,6 +57,11 @@ def test_breakout_quick_partial(tmp_path):
     # The discovered object is graded against ground truth after the loop.
     if "obj1" in (out / "results.md").read_text():
         assert "Evaluation against ground truth" in (out / "results.md").read_text()
+    # The CMA-ES search's per-generation curve is kept with the run.
+    disc = next(json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if '"discovery"' in l)
+    curves = np.load(out / "curves" / "01_discover_actions.npz")
+    assert curves["discovery/best_loss"].shape == (disc["generations"],)
+    assert np.isfinite(curves["discovery/best_f1"]).all()
     # The test score again, from the run directory alone (hypejax.load_policy).
     check_test_score_reproduced(out)
     with pytest.raises(ValueError, match="option must be an int in"):
@@ -111,6 +116,11 @@ def test_resume_of_a_directory_without_a_run_is_an_error(tmp_path, capsys):
     (["--set", "random_frames=0"], "positive int"),
     (["--set", "random_frames"], "PATH=VALUE"),
     (["--resume", "--overwrite"], "not allowed with"),
+    (["--seed", "1", "--seeds", "0,1"], "not allowed with"),
+    (["--seeds", "2-1"], "runs backwards"),
+    (["--seeds", "0,0"], "repeated"),
+    (["--seeds", "a"], "like 0,1,2 or 0-4"),
+    (["--seed", "-1"], "must be >= 0"),
 ])
 def test_bad_command_lines_name_the_problem(tmp_path, capsys, argv, match):
     err = _exit_message(capsys, ["--quick", "--out", str(tmp_path / "x"), "--quiet", *argv])
@@ -199,3 +209,20 @@ def test_full_pusher_loop_learns_gripper_block_and_reward_options(tmp_path):
         ("actions", "s0", "object"), ("s0", "s2", "object"), ("s2", "s4", "reward")], res["levels"]
     assert res["finished"], res["reason"]
     assert res["score"] >= 0.5, res["score"]
+
+
+def test_seeds_runs_each_seed_and_writes_one_aggregate_table(tmp_path):
+    out = tmp_path / "many"
+    agg = pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--max-stages", "1", "--test-games", "2",
+                       "--quiet"])
+    assert agg["seeds"] == [0, 2] and [r["seed"] for r in agg["runs"]] == [0, 2]
+    for seed in (0, 2):
+        assert json.loads((out / f"seed{seed}" / "results.json").read_text())["seed"] == seed
+    saved = json.loads((out / "seeds.json").read_text())
+    assert saved["seeds"] == [0, 2] and saved["score"]["min"] <= saved["score"]["median"] <= saved["score"]["max"]
+    rows = [l for l in (out / "seeds.md").read_text().splitlines() if l.startswith("| ")]
+    assert [r.split("|")[1].strip() for r in rows[1:]] == ["0", "2", "median [min, max]"]
+    assert Image.open(out / "seeds.png").size[0] > 300
+    # A second call into the same directory keeps the runs unless told otherwise.
+    with pytest.raises(SystemExit):
+        pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--quiet"])

@@ -202,7 +202,7 @@ def test_sweep_sharded_over_4_devices_equals_unsharded():
 def test_experiment_sweep_cli_writes_table_and_plot(tmp_path):
     from experiments import sweep as exp
 
-    res = exp.main(["--stage", "ppo-cartpole", "--quick", "--timesteps", "256", "--seeds", "2",
+    res = exp.main(["--stage", "ppo-cartpole", "--quick", "--timesteps", "256", "--seeds", "0,1",
                     "--out", str(tmp_path)])
     md = (tmp_path / "sweep.md").read_text()
     rows = [l for l in md.splitlines() if l.startswith("| ") and "---" not in l]
@@ -222,10 +222,25 @@ def test_gripper_option_sweep_learns():
 
     cfg = PPOConfig(num_envs=8, num_steps=64, total_timesteps=32_768, update_epochs=4,
                     num_minibatches=4)
-    res = exp.run_sweep("gripper-option", cfg, {"lr": [1e-3], "ent_coef": [0.0]}, seeds=2)
+    res = exp.run_sweep("gripper-option", cfg, {"lr": [1e-3], "ent_coef": [0.0]}, seeds=(0, 1))
     curve = np.asarray(res["curves"][0], float)
     # Updates in which no option episode ended have no return (NaN).
     done = curve[np.isfinite(curve)]
     assert done.size >= 6, curve
     first, last = done[:3].mean(), done[-3:].mean()
     assert last > first + 1.0, (first, last, curve)
+
+
+def test_quick_sweep_learns_and_writes_strict_json(tmp_path):
+    """``experiments.sweep --quick`` sweeps a stage where learning shows within
+    its budget (CartPole: random play lasts ~22 steps) and writes standard JSON."""
+    from experiments import sweep as exp
+
+    res = exp.main(["--quick", "--out", str(tmp_path)])
+    assert res["stage"] == "ppo-cartpole"
+    text = (tmp_path / "sweep.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    best = max(res["rows"], key=lambda r: r["mean"])
+    curve = np.asarray(res["curves"][0], float)
+    assert np.isfinite(curve).all()
+    assert best["mean"] > 1.3 * np.mean([c[0] for c in res["curves"]]), (best, res["curves"])
