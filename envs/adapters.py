@@ -279,22 +279,11 @@ class GymnasiumEnv(gymnasium.Env):
         return self._state
 
 
-def gymnasium_id(name: str) -> str:
-    """The gymnasium id of a registered env name: ``"hypejax/<name>-v0"``."""
-    return f"hypejax/{name}-v0"
+gymnasium_id = core.gymnasium_id
 
 
 def register_gymnasium() -> list[str]:
-    """Register every :func:`envs.core.registered` env with gymnasium (idempotent);
-    returns the ids, usable as ``gymnasium.make("hypejax/Pusher-v0")``."""
-    ids = []
-    for name in core.registered():
-        env_id = gymnasium_id(name)
-        if env_id not in gymnasium.registry:
-            gymnasium.register(
-                id=env_id,
-                entry_point="envs.adapters:GymnasiumEnv",
-                kwargs={"name_or_env": name},
-            )
-        ids.append(env_id)
-    return ids
+    """Register every :func:`envs.core.registered` env with gymnasium (idempotent;
+    :func:`envs.core.register` already does it for each); returns the ids,
+    usable as ``gymnasium.make("hypejax/Pusher-v0")``."""
+    return [core.register_gymnasium_id(name) for name in core.registered()]

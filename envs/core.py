@@ -30,6 +30,7 @@ what an out-of-range action does.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any, Callable, Generic, TypeVar
 
@@ -109,7 +110,36 @@ def check_action(action: Any, env_name: str) -> jax.Array:
         raise EnvError(
             f"{env_name}.step expects an integer action, got dtype {dtype}"
         )
-    return jnp.asarray(action, jnp.int32)
+    return as_action(action)
+
+
+_INT32 = np.iinfo(np.int32)
+
+
+def as_action(action: Any) -> Any:
+    """An integer action as the int32 the dynamics read. A host value beyond
+    int32 (an int64 or uint64, a big Python int) becomes -1, out of range and
+    so each env's documented no-op, instead of wrapping round to a valid move
+    (2**32 + 2 would wrap to 2). A traced value keeps its dtype here: without
+    ``jax_enable_x64`` it is at most 32 bits, and ``_step`` narrows wide ones
+    the same way."""
+    if isinstance(action, jax.core.Tracer):
+        return action
+    a = np.asarray(action)
+    if a.dtype.kind in "iu" and not (_INT32.min <= int(a) <= _INT32.max):
+        return np.int32(-1)
+    return action
+
+
+def _qualname(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+@functools.lru_cache(maxsize=None)
+def _state_shapes(env: "Environment") -> list:
+    """The shapes of one env's state leaves (nothing is computed)."""
+    return jax.tree.leaves(jax.eval_shape(env.reset_env, jax.random.PRNGKey(0), env.default_params))
+
 
 
 class Environment(Generic[S, P]):
@@ -154,17 +184,28 @@ class Environment(Generic[S, P]):
             return self.default_params
         if not isinstance(params, self.params_cls):
             raise EnvError(
-                f"{self.name} got params of type {type(params).__name__}; "
-                f"expected {self.params_cls.__name__} (a params object of another env?)"
+                f"{self.name} got params of type {_qualname(type(params))}; "
+                f"expected {_qualname(self.params_cls)} (a params object of another env?)"
             )
         return params
 
     def _check_state(self, state: Any) -> S:
         if not isinstance(state, self.state_cls):
             raise EnvError(
-                f"{self.name} got a state of type {type(state).__name__}; "
-                f"expected {self.state_cls.__name__}"
+                f"{self.name} got a state of type {_qualname(type(state))}; "
+                f"expected {_qualname(self.state_cls)} (a state of another env?)"
             )
+        # A whole batch of states (every field with one extra leading axis)
+        # would otherwise fail deep inside the dynamics with a broadcasting error.
+        want, got = _state_shapes(self), jax.tree.leaves(state)
+        if len(got) == len(want) and got:
+            gs = [tuple(jnp.shape(g)) for g in got]
+            ws = [tuple(w.shape) for w in want]
+            if gs != ws and all(len(g) == len(w) + 1 and g[1:] == w for g, w in zip(gs, ws)) \
+                    and len({g[0] for g in gs}) == 1:
+                raise EnvError(
+                    f"{self.name}.step got a batch of {gs[0][0]} states (a leading axis on every field); "
+                    "step a batch with jax.vmap(env.step, in_axes=(0, 0, 0, None))")
         return state
 
     # ------------------------------------------------------------------- API
@@ -186,7 +227,7 @@ class Environment(Generic[S, P]):
         """
         params = self._check_params(params)
         state = self._check_state(state)
-        check_action(action, self.name)
+        action = check_action(action, self.name)
         return self._step(key, state, action, params)
 
     @partial(jax.jit, static_argnums=(0,))
@@ -196,6 +237,8 @@ class Environment(Generic[S, P]):
 
     @partial(jax.jit, static_argnums=(0,))
     def _step(self, key: jax.Array, state: S, action: jax.Array, params: P):
+        if jnp.iinfo(action.dtype).bits > 32:  # only with jax_enable_x64
+            action = jnp.where((action < _INT32.min) | (action > _INT32.max), -1, action)
         action = jnp.asarray(action, jnp.int32)
         key_step, key_reset = jax.random.split(key)
         state_st, reward, terminated, truncated, info = self.step_env(
@@ -271,10 +314,29 @@ _REGISTRY: dict[str, Callable[[], Environment]] = {}
 
 
 def register(name: str, factory: Callable[[], Environment]) -> None:
-    """Register ``factory`` under ``name`` for :func:`make`."""
+    """Register ``factory`` under ``name`` for :func:`make`, and with
+    gymnasium as ``"hypejax/<name>-v0"`` (:func:`gymnasium_id`): after
+    ``import envs``, ``gymnasium.make("hypejax/Pusher-v0")`` works."""
     if name in _REGISTRY:
         raise ValueError(f"environment {name!r} is already registered")
     _REGISTRY[name] = factory
+    register_gymnasium_id(name)
+
+
+def gymnasium_id(name: str) -> str:
+    """The gymnasium id of a registered env name: ``"hypejax/<name>-v0"``."""
+    return f"hypejax/{name}-v0"
+
+
+def register_gymnasium_id(name: str) -> str:
+    """Register env ``name`` with gymnasium (idempotent; the env is built, by
+    :class:`envs.adapters.GymnasiumEnv`, only when gymnasium makes it)."""
+    import gymnasium
+
+    env_id = gymnasium_id(name)
+    if env_id not in gymnasium.registry:
+        gymnasium.register(id=env_id, entry_point="envs.adapters:GymnasiumEnv", kwargs={"name_or_env": name})
+    return env_id
 
 
 def registered() -> list[str]:
@@ -309,6 +371,8 @@ def rollout(
     ``reward``, ``terminated``, ``truncated``, ``obs`` (observation *before*
     the action) and, with ``render=True``, ``frame`` (uint8/float (84, 84)).
     """
+    if not isinstance(num_steps, (int, np.integer)) or isinstance(num_steps, bool) or num_steps < 1:
+        raise EnvError(f"rollout num_steps must be a positive int, got {num_steps!r}")
     params = env._check_params(params)
     key, key_reset = jax.random.split(key)
     obs, state = env.reset(key_reset, params)

@@ -83,6 +83,7 @@ __all__ = [
     "vision_loss",
     "source_eligibility",
     "discover",
+    "check_frame_values",
     "evaluate",
     "BAD_FITNESS",
 ]
@@ -484,6 +485,29 @@ def _bad_fitness(f: jax.Array) -> jax.Array:
     return jnp.where(jnp.isfinite(f), f, BAD_FITNESS)
 
 
+def check_frame_values(frames: Any, input_scale: float | None = None) -> None:
+    """Refuse frames the extractor would read wrongly, with what to do:
+    non-finite values; integer pixels outside 0..255 (they are scaled by
+    1/255); float frames outside [0, 1] (taken as already scaled), unless
+    ``input_scale`` (:class:`ExtractorConfig`) says how to scale them."""
+    f = np.asarray(frames)
+    if np.issubdtype(f.dtype, np.floating):
+        bad = ~np.isfinite(f)
+        if bad.any():
+            t = int(np.argwhere(bad.reshape(len(f), -1).any(axis=1))[0, 0])
+            raise ValueError(f"frames hold {int(bad.sum())} non-finite values (NaN or inf), the first in frame {t}")
+    if input_scale is not None:
+        return
+    lo, hi = float(f.min()), float(f.max())
+    if np.issubdtype(f.dtype, np.integer) and (lo < 0 or hi > 255):
+        raise ValueError(f"integer frames must be pixels in 0..255 (they are scaled by 1/255), got values in "
+                         f"[{lo:g}, {hi:g}]; rescale them or set ExtractorConfig.input_scale")
+    if np.issubdtype(f.dtype, np.floating) and (lo < 0 or hi > 1 + 1e-6):
+        hint = " (they look like 0..255 pixels: pass them as uint8 or divide by 255)" if hi > 1.5 else ""
+        raise ValueError(f"float frames must lie in [0, 1], got values in [{lo:g}, {hi:g}]{hint}; "
+                         "or set ExtractorConfig.input_scale")
+
+
 def discover(
     frames: jax.Array,
     source: jax.Array,
@@ -531,6 +555,7 @@ def discover(
     if key is None:
         raise ValueError("discover needs an explicit PRNG key")
     frames = ex.check_frames(frames)
+    check_frame_values(frames, config.extractor.input_scale)
     T = frames.shape[0]
     source = _check_source(source, T)
     abstract = _is_abstract(source)

@@ -150,7 +150,11 @@ class EvaluationConfig:
         ``"es"`` (CMA-ES, one search per option).
       ppo, es: the learners' configurations (``es.hidden`` is the MLP width).
       option_env: the option MDP (switching period, E / C factors of Eq. 6).
-      eps_causal: Eq. (8) threshold, in intrinsic reward per env step.
+      eps_causal: Eq. (8) threshold, in intrinsic reward per env step (>= 0:
+        a learned option must do at least as well as random ones).
+      causal_test: False confirms every option with a finite measurement,
+        skipping Eq. (8) (an ablation of the test; also how the loop's tests
+        force a level to be added).
       eval_envs: environments run in parallel to measure the options.
       eval_steps: env steps per environment (the same for the random policy).
       eval_greedy: measure the learned option with argmax actions instead of
@@ -190,6 +194,7 @@ class EvaluationConfig:
     es: ESConfig = ESConfig()
     option_env: OptionEnvConfig = OptionEnvConfig()
     eps_causal: float = 0.05
+    causal_test: bool = True
     eval_envs: int = 8
     eval_steps: int = 200
     eval_greedy: bool = False
@@ -221,6 +226,10 @@ class EvaluationConfig:
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"EvaluationConfig.{f} must be a positive int, got {v!r}")
+        if not (isinstance(self.mlp_hidden, tuple) and all(
+                isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in self.mlp_hidden)):
+            raise ValueError(f"EvaluationConfig.mlp_hidden must be a tuple of layer widths >= 1, got "
+                             f"{self.mlp_hidden!r}")
         if self.es_fitness not in ES_FITNESS:
             raise ValueError(f"es_fitness must be one of {ES_FITNESS}, got {self.es_fitness!r}")
         if not isinstance(self.es_ladder, tuple) or not all(isinstance(r, PolicyClass) for r in self.es_ladder):
@@ -228,8 +237,12 @@ class EvaluationConfig:
         if self.es_select not in ("best", "mean"):
             raise ValueError(f"es_select must be 'best' or 'mean', got {self.es_select!r}")
         _check_inputs_spec(self.es_inputs, "es_inputs")
-        if not np.isfinite(self.eps_causal):
-            raise ValueError(f"eps_causal must be finite, got {self.eps_causal!r}")
+        if not (np.isfinite(self.eps_causal) and self.eps_causal >= 0):
+            raise ValueError(f"EvaluationConfig.eps_causal must be a finite number >= 0, got {self.eps_causal!r} "
+                             "(a negative threshold confirms options worse than random; to skip the causal test "
+                             "set causal_test=False)")
+        if not isinstance(self.causal_test, (bool, np.bool_)):
+            raise TypeError(f"EvaluationConfig.causal_test must be a bool, got {self.causal_test!r}")
 
 
 # ------------------------------------------------------------------ causal test
@@ -276,6 +289,11 @@ def causal_test(learned: Any, random: Any, eps_causal: Any) -> CausalResult:
         learned=learned, random=random, diff=diff, passed=passed,
         confirmed=jnp.any(passed), eps_causal=eps,
     )
+
+
+def _threshold(config: EvaluationConfig) -> float:
+    """Eq. (8)'s threshold; -inf when the test is switched off."""
+    return float(config.eps_causal) if config.causal_test else -np.inf
 
 
 # ------------------------------------------------------------------ fixed-option env
@@ -626,7 +644,7 @@ def learn_option_set(
         params, metrics, train_frames = out.params, out.metrics, int(out.total_env_steps)
         r_learned, h_learned, x_learned, n_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
         r_random, h_random, _, _ = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
-        causal = causal_test(r_learned, r_random, config.eps_causal)
+        causal = causal_test(r_learned, r_random, _threshold(config))
         eval_frames = 2 * eval_once
     else:
         rungs = config.es_ladder or (PolicyClass(config.es_inputs, config.es.hidden, config.es.max_frames),)
@@ -637,7 +655,7 @@ def learn_option_set(
             # Fields the programs do not read are normalised, so that equal
             # programs are compiled once.
             rcfg = dataclasses.replace(
-                config, name="", es_ladder=(), es_inputs=inputs, eps_causal=0.0,
+                config, name="", es_ladder=(), es_inputs=inputs, eps_causal=0.0, causal_test=True,
                 es=dataclasses.replace(config.es, hidden=rung.hidden, max_frames=rung.max_frames),
             )
             progs = _programs(env, rcfg, _OEnvKey(oenv))
@@ -650,7 +668,7 @@ def learn_option_set(
                 eval_frames += eval_once
             eval_frames += eval_once
             train_frames += f_i
-            c_i = causal_test(r_l, r_random, config.eps_causal)
+            c_i = causal_test(r_l, r_random, _threshold(config))
             n_pass = int(np.asarray(c_i.passed).sum())
             ladder.append((("inputs", inputs), ("hidden", rung.hidden), ("train_frames", f_i),
                            ("learned", tuple(np.asarray(r_l).round(4).tolist())), ("passed", n_pass)))

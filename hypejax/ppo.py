@@ -49,6 +49,9 @@ __all__ = [
     "RolloutOutput",
     "compute_gae",
     "check_finite",
+    "HPARAM_RANGES",
+    "hparams_out_of_range",
+    "describe_hparam_mask",
 ]
 
 
@@ -188,6 +191,11 @@ class TrainOutput:
         finite: bool scalar, every update was finite.
         first_nonfinite_update: int32 scalar, index of the first non-finite
             update or -1.
+        invalid_hparams: int32 scalar, :func:`hparams_out_of_range` of the
+            hparams trained with (0: all in range). Hparams given concretely
+            are checked before training (``ValueError``); traced ones (a
+            sweep under ``jit``/``vmap``) here, and :func:`check_finite`
+            raises on them.
     """
 
     params: Any
@@ -195,6 +203,7 @@ class TrainOutput:
     total_env_steps: jax.Array
     finite: jax.Array
     first_nonfinite_update: jax.Array
+    invalid_hparams: Any = 0
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -272,6 +281,39 @@ def _as_hparams(config: PPOConfig, hparams: Any) -> PPOHParams:
             f"hparams must be None, a PPOHParams or a dict, got {type(hparams).__name__}"
         )
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), hp)
+
+
+# The ranges PPOConfig checks, for hparams given (maybe traced) to train();
+# lr = 0 is allowed here, the control run of a sweep. (field, lowest, lowest
+# allowed, highest or None)
+HPARAM_RANGES: tuple[tuple[str, float, bool, float | None], ...] = (
+    ("lr", 0.0, True, None), ("ent_coef", 0.0, True, None), ("clip_eps", 0.0, False, None),
+    ("vf_coef", 0.0, True, None), ("gamma", 0.0, True, 1.0), ("gae_lambda", 0.0, True, 1.0),
+    ("max_grad_norm", 0.0, False, None),
+)
+
+
+def hparams_out_of_range(hp: PPOHParams) -> jax.Array:
+    """int32 bit mask (bit i: ``HPARAM_RANGES[i]``'s field is non-finite or
+    out of range; 0: all fine). Works on traced hparams."""
+    mask = jnp.int32(0)
+    for i, (name, lo, closed, hi) in enumerate(HPARAM_RANGES):
+        v = jnp.asarray(getattr(hp, name), jnp.float32)
+        ok = jnp.isfinite(v) & ((v >= lo) if closed else (v > lo))
+        if hi is not None:
+            ok = ok & (v <= hi)
+        mask = mask | jnp.where(ok, 0, 1 << i).astype(jnp.int32)
+    return mask
+
+
+def describe_hparam_mask(mask: int) -> str:
+    """The fields a :func:`hparams_out_of_range` mask names, with their ranges."""
+    out = []
+    for i, (name, lo, closed, hi) in enumerate(HPARAM_RANGES):
+        if int(mask) >> i & 1:
+            rng = f"{'>=' if closed else '>'} {lo:g}" + (f" and <= {hi:g}" if hi is not None else "")
+            out.append(f"{name} (must be finite and {rng})")
+    return ", ".join(out)
 
 
 @struct.dataclass
@@ -424,6 +466,10 @@ def make_train(
 
     def train(key: jax.Array, hparams: Any = None, init_params: Any = None) -> TrainOutput:
         hp = _as_hparams(cfg, hparams)
+        bad_hp = hparams_out_of_range(hp)
+        if not isinstance(bad_hp, jax.core.Tracer) and int(bad_hp):
+            raise ValueError(f"PPO hparams out of range: {describe_hparam_mask(int(bad_hp))}; got "
+                             + ", ".join(f"{n}={float(getattr(hp, n)):g}" for n, *_ in HPARAM_RANGES))
         key, k_init, k_reset = jax.random.split(key, 3)
         runner = init_runner(k_reset)
         obs0 = runner[1][0]
@@ -540,6 +586,7 @@ def make_train(
             total_env_steps=jnp.asarray(cfg.num_updates * cfg.batch_size, jnp.int32),
             finite=fin.all(),
             first_nonfinite_update=first_bad,
+            invalid_hparams=bad_hp,
         )
 
     return train
@@ -555,6 +602,12 @@ def check_finite(output: Any, name: str) -> None:
     """
     if not hasattr(output, "finite"):
         raise TypeError(f"check_finite expects a learner output, got {type(output).__name__}")
+    invalid = np.asarray(getattr(output, "invalid_hparams", 0))
+    if invalid.any():
+        runs = np.argwhere(invalid) if invalid.ndim else np.zeros((1, 0), int)
+        details = "; ".join(f"run {tuple(int(j) for j in idx)}: {describe_hparam_mask(int(invalid[tuple(idx)]))}"
+                            for idx in runs[:8])
+        raise ValueError(f"{name}: trained with hparams out of range ({details})")
     finite = np.asarray(output.finite)
     if finite.all():
         return

@@ -223,6 +223,7 @@ def score_options(
     actions when ``h`` is empty): float32[1]. See :func:`episodes`; uses
     ``num_top * num_envs * num_steps`` frames (``num_envs * num_steps`` with
     ``random_policy``)."""
+    _check_counts(num_envs=num_envs, num_steps=num_steps)
     ret, _ = _episodes_jit(env, env_params, key, h, int(num_envs), int(num_steps), bool(greedy), bool(random_policy))
     return np.asarray(ret.mean(axis=1))
 
@@ -245,9 +246,16 @@ def episodes(
 
     Returns numpy ``(returns float32[n, num_envs], won bool[n, num_envs])``:
     the extrinsic return and whether any step was rewarded (> 0)."""
+    _check_counts(num_envs=num_envs, **({} if num_steps is None else {"num_steps": num_steps}))
     steps = int(env_params.max_steps_in_episode) if num_steps is None else int(num_steps)
     ret, won = _episodes_jit(env, env_params, key, h, int(num_envs), steps, bool(greedy), bool(random_policy))
     return np.asarray(ret), np.asarray(won)
+
+
+def _check_counts(**counts: Any) -> None:
+    for name, v in counts.items():
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
 
 
 @partial(jax.jit, static_argnames=("env", "num_envs", "num_steps", "greedy", "random_policy"))
@@ -312,4 +320,5 @@ def play(env: Environment, env_params: Any, key: jax.Array, h: hi.Hierarchy, opt
     """A recording of top option ``option`` of ``h`` held for ``num_steps``
     steps (:class:`HoldOption`) with the rendered frames (``rendered``: for
     GIFs and pictures of the objects)."""
+    _check_counts(num_steps=num_steps)
     return scan(env, env_params, key, num_steps, HoldOption(int(option), bool(greedy)), h, render=True)

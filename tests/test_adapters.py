@@ -235,3 +235,19 @@ def test_register_gymnasium():
     obs, r, te, tr, _ = env.step(1)
     assert env.render().shape == (84, 84, 3)
     env.close()
+
+
+def test_gymnasium_ids_exist_after_import_envs():
+    """No call to register_gymnasium: ``import envs`` registers every env,
+    and an env registered later is registered with gymnasium too."""
+    import subprocess
+    import sys
+
+    code = ("import gymnasium, envs\n"
+            "env = gymnasium.make('hypejax/Breakout-v0')\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "envs.register('Mine', lambda: envs.make('Pusher')[0])\n"
+            "print(obs.shape, 'hypejax/Mine-v0' in gymnasium.registry)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["(84,", "84)", "True"]

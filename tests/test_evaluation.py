@@ -311,8 +311,9 @@ def test_policy_class_validated():
 
 def _ladder_run(pusher, eps_causal):
     env, params = pusher
+    test = {"causal_test": False} if eps_causal is None else {"eps_causal": eps_causal}
     cfg = dataclasses.replace(
-        TINY, learner="es", eps_causal=eps_causal, es_select="mean", es_fitness="margin",
+        TINY, learner="es", **test, es_select="mean", es_fitness="margin",
         es=ESConfig(population_size=4, num_generations=4, episodes_per_candidate=1, episode_length=8),
         es_ladder=(ev.PolicyClass("controlled", 0, 30), ev.PolicyClass(None, 4, 30)),
     )
@@ -323,7 +324,7 @@ def _ladder_run(pusher, eps_causal):
 
 def test_occam_ladder_stops_at_the_simplest_class_that_passes(pusher):
     once = TINY.eval_envs * TINY.eval_steps
-    passed = _ladder_run(pusher, -1.0)  # every option passes Eq. (8)
+    passed = _ladder_run(pusher, None)  # every option passes (the causal test off)
     assert [dict(r)["hidden"] for r in passed.ladder] == [0]
     assert dict(passed.ladder[0])["inputs"] == ("relative",)  # primitive source: no learned motion
     # One search budget (a generation may overrun it), one learned and one random measurement.

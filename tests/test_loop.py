@@ -1,7 +1,7 @@
 """The automatic HyPE loop: resumption, checkpoint refusal, no ground truth.
 
 Budgets are tiny (the pusher with perfect perception, a few hundred PPO steps)
-and ``eps_causal`` is set so that the causal test passes: these tests check
+and the causal test is off (``causal_test=False``), so options pass: these tests check
 the orchestration (stages, keys, checkpoints, the ledger and the log), not
 learning, which tests/test_evaluation.py and the experiments cover.
 """
@@ -31,7 +31,7 @@ def tiny_pusher(**kw) -> loop.HyPEConfig:
         ppo=dataclasses.replace(base.ppo, num_envs=2, num_steps=32, total_timesteps=128, update_epochs=1, num_minibatches=1),
         eval_envs=2, eval_steps=16, embed_dim=16,
         # Always confirmed, so that a level is added and its params compared.
-        eps_causal=-1.0,
+        causal_test=False,
     )
     cfg = loop.HyPEConfig(
         env_name="Pusher", perception="state", random_frames=400, hold_mean=3.0, record_frames=200,

@@ -296,21 +296,40 @@ def test_nonfinite_loss_flagged_and_named(small):
     _, one, batch = small
     good = one(jax.random.PRNGKey(0), _hps())
     check_finite(good, "option_0")  # no error
-    assert int(good.first_nonfinite_update) == -1
+    assert int(good.first_nonfinite_update) == -1 and int(good.invalid_hparams) == 0
     bad = one(jax.random.PRNGKey(0), _hps(lr=float("nan")))
     assert not bool(bad.finite)
     # The first minibatch step of update 0 writes NaN into the params.
     assert int(bad.first_nonfinite_update) == 0
     assert not np.asarray(bad.metrics["finite"]).any()
-    with pytest.raises(NonFiniteLossError, match="block_push_3.*update 0"):
-        check_finite(bad, "block_push_3")
+    # A non-finite loss from in-range hparams (e.g. the env's rewards).
+    blown = good.replace(finite=jnp.bool_(False), first_nonfinite_update=jnp.int32(4))
+    with pytest.raises(NonFiniteLossError, match="block_push_3.*update 4"):
+        check_finite(blown, "block_push_3")
     # Vmapped outputs name the failing run.
-    hps = PPOHParams.stack([_hps(), _hps(lr=float("nan")), _hps()])
+    hps = PPOHParams.stack([_hps(), _hps(), _hps()])
     both = batch(jax.random.split(jax.random.PRNGKey(0), 3), hps)
-    with pytest.raises(NonFiniteLossError, match=r"opt: .*1 of 3 runs: run \(1,\)"):
+    both = both.replace(finite=jnp.asarray([True, False, True]), first_nonfinite_update=jnp.asarray([-1, 2, -1]))
+    with pytest.raises(NonFiniteLossError, match=r"opt: .*1 of 3 runs: run \(1,\) at update 2"):
         check_finite(both, "opt")
     with pytest.raises(TypeError, match="learner output"):
         check_finite({"finite": True}, "x")
+
+
+def test_traced_hparams_out_of_range_are_named(small, cartpole):
+    train, one, batch = small
+    # Given concretely: refused before any work.
+    with pytest.raises(ValueError, match=r"lr \(must be finite and >= 0\).*lr=-1"):
+        train(jax.random.PRNGKey(0), _hps(lr=-1.0))
+    # Traced (a sweep): trained, flagged per run, and named by check_finite.
+    hps = PPOHParams.stack([_hps(), _hps(gamma=5.0), _hps(lr=float("nan"), clip_eps=-0.1)])
+    out = batch(jax.random.split(jax.random.PRNGKey(0), 3), hps)
+    assert np.asarray(out.invalid_hparams).tolist()[0] == 0
+    with pytest.raises(ValueError, match=r"run \(1,\): gamma \(must be finite and >= 0 and <= 1\); "
+                                         r"run \(2,\): lr .*, clip_eps"):
+        check_finite(out, "sweep")
+    # lr = 0 is a sweep's control run, not an error.
+    check_finite(one(jax.random.PRNGKey(0), _hps(lr=0.0)), "control")
 
 
 # ---------------------------------------------------------- bad input

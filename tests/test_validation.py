@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 
 from hypejax.es_policy import ESConfig
@@ -69,3 +71,98 @@ def test_traced_env_params_are_left_to_the_env():
     _, p = envs.make("Pusher")
     batched = jax.vmap(lambda m: p.replace(max_steps_in_episode=m))(jnp.array([10, 20]))
     assert batched.max_steps_in_episode.shape == (2,)
+
+
+@pytest.mark.parametrize("value", [-1.0, -1e-9, math.nan, math.inf])
+def test_evaluation_config_refuses_a_negative_or_non_finite_causal_threshold(value):
+    from hypejax.evaluation import EvaluationConfig
+
+    with pytest.raises(ValueError, match="EvaluationConfig.eps_causal.*causal_test=False"):
+        EvaluationConfig(eps_causal=value)
+    EvaluationConfig(eps_causal=0.0, causal_test=False)
+
+
+@pytest.mark.parametrize("frames,match", [
+    (np.full((40, 8, 8), np.nan, np.float32), "non-finite"),
+    (np.where(np.arange(40)[:, None, None] == 7, np.inf, 0.5) * np.ones((40, 8, 8), np.float32), "frame 7"),
+    (np.full((40, 8, 8), 200.0, np.float32), "look like 0..255"),
+    (np.full((40, 8, 8), -0.5, np.float32), r"lie in \[0, 1\]"),
+    (np.full((40, 8, 8), 300, np.int32), "0..255"),
+])
+def test_discover_refuses_frames_it_would_read_wrongly(frames, match):
+    import jax
+
+    from hypejax import discovery
+
+    with pytest.raises(ValueError, match=match):
+        discovery.discover(frames, np.zeros(40, np.int32), key=jax.random.PRNGKey(0), verbose=False)
+
+
+def test_frames_on_another_scale_pass_with_an_input_scale():
+    from hypejax import discovery
+
+    discovery.check_frame_values(np.full((4, 8, 8), 200.0, np.float32), input_scale=1 / 255)
+    discovery.check_frame_values(np.full((4, 8, 8), 255, np.uint8))
+    discovery.check_frame_values(np.full((4, 8, 8), 1.0, np.float32))
+
+
+@pytest.mark.parametrize("env_name,wrapping_to_a_move", [("Breakout", 2**32 + 2), ("Pusher", 2**32 + 3)])
+@pytest.mark.parametrize("as_type", [int, np.int64, np.uint64])
+def test_actions_beyond_int32_are_the_documented_no_op_not_a_wrapped_move(env_name, wrapping_to_a_move, as_type):
+    import jax
+
+    import envs
+
+    env, params = envs.make(env_name)
+    key = jax.random.PRNGKey(0)
+    _, state = env.reset(key, params)
+    noop = env.step(key, state, -1, params)[1]
+    wrapped = env.step(key, state, as_type(wrapping_to_a_move), params)[1]
+    move = env.step(key, state, wrapping_to_a_move - 2**32, params)[1]
+    for a, b in zip(jax.tree.leaves(wrapped), jax.tree.leaves(noop)):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(move), jax.tree.leaves(noop)))
+
+
+def test_env_errors_say_what_went_wrong():
+    import jax
+
+    import envs
+    from envs.core import EnvError, rollout
+
+    bk, bk_params = envs.make("Breakout")
+    pu, pu_params = envs.make("Pusher")
+    key = jax.random.PRNGKey(0)
+    # Two classes both called EnvParams: the message names their modules.
+    with pytest.raises(EnvError, match=r"envs\.pusher\.EnvParams.*expected envs\.breakout\.EnvParams"):
+        bk.reset(key, pu_params)
+    # A batch of states stepped without vmap.
+    _, states = jax.vmap(bk.reset, in_axes=(0, None))(jax.random.split(key, 3), bk_params)
+    with pytest.raises(EnvError, match="batch of 3 states.*jax.vmap"):
+        bk.step(key, states, 0, bk_params)
+    _, one = bk.reset(key, bk_params)
+    bk.step(key, one, 0, bk_params)
+    with pytest.raises(EnvError, match="num_steps must be a positive int, got -1"):
+        rollout(bk, key, None, -1, bk_params)
+
+
+@pytest.mark.parametrize("kw", [{"num_envs": 0}, {"num_steps": -1}, {"num_steps": 2.5}])
+def test_scoring_refuses_bad_counts(kw):
+    import jax
+
+    import envs
+    from hypejax import hierarchy, rollouts
+
+    env, params = envs.make("Pusher")
+    args = {"num_envs": 2, "num_steps": 4, **kw}
+    with pytest.raises(ValueError, match=f"{next(iter(kw))} must be a positive int"):
+        rollouts.score_options(env, params, jax.random.PRNGKey(0), hierarchy.hierarchy(5), **args)
+
+
+@pytest.mark.parametrize("hidden", [(0,), (64, -1), [64], (2.5,)])
+def test_evaluation_config_refuses_bad_layer_widths(hidden):
+    from hypejax.evaluation import EvaluationConfig
+
+    with pytest.raises(ValueError, match="EvaluationConfig.mlp_hidden"):
+        EvaluationConfig(mlp_hidden=hidden)
+    EvaluationConfig(mlp_hidden=())
