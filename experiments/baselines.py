@@ -536,7 +536,7 @@ def _plot(results: list[dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__,
+    ap = argparse.ArgumentParser(description=cli.plain(__doc__),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", choices=ENVS, default="breakout")
     ap.add_argument("--budget", type=int, default=None, help="learning frames per method")

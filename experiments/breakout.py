@@ -1,21 +1,29 @@
 """Breakout from pixels with the automatic HyPE loop.
 
-    python -m experiments.breakout [--quick] [--seed N] [--out DIR] [--resume | --overwrite]
+    python -m experiments.breakout [--quick] [--seed N | --seeds LIST] [--out DIR] [--resume | --overwrite]
                                    [--set PATH=VALUE ...] [--max-stages K] [--frame-budget F]
-                                   [--print-config]
+                                   [--test-games G] [--print-config] [--quiet]
 
 Runs :func:`hypejax.loop.run` (random data -> paddle from the primitive
 actions -> paddle options -> ball from the paddle -> ball option, each step
 decided by the paper's tests) and writes to the run directory:
 
 * ``metrics.jsonl``        every decision of the loop (one JSON object a line),
+* ``curves/NN_stage.npz``  the inner learning curves of each stage (CMA-ES loss and
+                           F1 per generation, PPO / CMA-ES metrics per update),
 * ``stages/``              per-stage checkpoints (``--resume`` continues there),
 * ``hierarchy/``           the learned hierarchy and extractors (checkpoint),
 * ``learning_curve.png``   the loop's score per added level and the final test score
                            against frames (log x, as the paper),
 * ``objects.png``          the discovered objects marked on sample frames,
 * ``policy.gif``           the final policy playing, the tracked objects marked,
-* ``results.md``           a results table, ``results.json`` (shared schema).
+* ``results.md``           a results table, ``results.json`` (shared schema; ``test``
+                           records how the test score was measured, which
+                           ``hypejax.load_policy`` reads).
+
+With ``--seeds`` each seed runs into ``OUT/seed<N>`` and ``OUT/seeds.md``,
+``seeds.json`` and ``seeds.png`` give every seed's frames and test score,
+their median and range.
 
 Ground truth is used here, and only here, AFTER the loop: to grade the learned
 extractors against ``env.true_positions`` (section "evaluation against ground
@@ -52,13 +60,27 @@ SCORE_METRIC = "blocks per 5-ball game"
 
 
 class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    pass
+    def _get_help_string(self, action: argparse.Action) -> str:
+        # A default worth showing: not a switch's False, not an unset None, not one the help gives.
+        text = action.help or ""
+        d = action.default
+        if d is None or d is False or d is argparse.SUPPRESS or d == [] or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+def _preset_budgets(env_key: str) -> str:
+    try:
+        full, quick = presets.full(env_key).frame_budget, presets.quick(env_key).frame_budget
+    except (KeyError, ValueError, TypeError):
+        return ""
+    return f"{full:,}; {quick:,} with --quick"
 
 
 def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     """The command line shared by the HyPE experiments (``env_key`` names the
     default run directory ``runs/<env_key>[-quick]-seed<N>``)."""
-    ap = argparse.ArgumentParser(description=description, formatter_class=_Help)
+    ap = argparse.ArgumentParser(description=cli.plain(description), formatter_class=_Help)
     ap.add_argument("--quick", action="store_true", help="small budgets: a few minutes on a 2-core CPU")
     seeds = ap.add_mutually_exclusive_group()
     seeds.add_argument("--seed", type=cli.count(0), default=0, help="base PRNG seed of the run")
@@ -76,7 +98,9 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
                          "tuple), e.g. --set evaluation.1.es.population_size=12; VALUE is a Python literal "
                          "(a bare word is a string); repeatable")
     ap.add_argument("--max-stages", type=cli.count(0), default=None, help="stop after this many stages (resume later)")
-    ap.add_argument("--frame-budget", type=cli.count(1), default=None, help="the preset's frame budget instead")
+    budgets = _preset_budgets(env_key)
+    ap.add_argument("--frame-budget", type=cli.count(1), default=None,
+                    help="frames the loop may use, instead of the preset's" + (f" (default: {budgets})" if budgets else ""))
     ap.add_argument("--test-games", type=cli.count(1), default=None, help="games/episodes of the final test")
     ap.add_argument("--print-config", action="store_true", help="print the config the run would use and exit")
     ap.add_argument("--quiet", action="store_true", help="no progress on the terminal (metrics.jsonl is still written)")

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from typing import Any
 
-__all__ = ["count", "seed_list", "strict_json"]
+__all__ = ["count", "seed_list", "strict_json", "plain"]
 
 
 def count(minimum: int):
@@ -60,3 +61,10 @@ def strict_json(obj: Any) -> Any:
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
+
+
+def plain(doc: str | None) -> str:
+    """A module docstring for ``--help``: reST roles and literals as plain
+    text (``:func:`x``` and ````x```` -> ``x``)."""
+    text = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", doc or "")
+    return re.sub(r"``([^`]+)``", r"\1", text)

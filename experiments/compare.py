@@ -50,6 +50,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from experiments import cli
 from experiments.baselines import validate_results
 
 __all__ = [
@@ -350,7 +351,7 @@ def plot_runs(results: list[dict], path: Path | str, title: str | None = None) -
 
 
 def main(argv: list[str] | None = None) -> str:
-    ap = argparse.ArgumentParser(description=__doc__,
+    ap = argparse.ArgumentParser(description=cli.plain(__doc__),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", type=Path, default=[Path("runs")],
                     help="run directories (searched recursively for results.json)")

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import cli
 import envs
 from hypejax import changepoints, interactions, presets, rollouts
 from hypejax import hierarchy as hier
@@ -288,7 +289,7 @@ def learn_breakout_hierarchy(key: jax.Array, config: PipelineConfig | None = Non
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=cli.plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("env", choices=("breakout", "pusher"))
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)

@@ -226,3 +226,16 @@ def test_seeds_runs_each_seed_and_writes_one_aggregate_table(tmp_path):
     # A second call into the same directory keeps the runs unless told otherwise.
     with pytest.raises(SystemExit):
         pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--quiet"])
+
+
+@pytest.mark.parametrize("mod", ["breakout", "pusher", "sweep", "baselines", "compare"])
+def test_help_is_plain_text_with_the_defaults(mod, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(f"experiments.{mod}").main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert e.value.code == 0 and ":func:" not in text and "``" not in text and ":class:" not in text
+    if mod in ("breakout", "pusher"):
+        assert "--seeds LIST" in text and "(default: 0)" in text and "with --quick)" in text
+        assert "(default: None)" not in text and "(default: False)" not in text
