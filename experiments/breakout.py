@@ -53,7 +53,7 @@ from envs import viz
 from hypejax import data as hdata
 from experiments import cli
 from experiments.cli import strict_json
-from hypejax import loop, perception, presets, rollouts
+from hypejax import loop, perception, presets, rollouts, runs
 
 ENV = "breakout"
 SCORE_METRIC = "blocks per 5-ball game"
@@ -104,6 +104,9 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     ap.add_argument("--test-games", type=cli.count(1), default=None, help="games/episodes of the final test")
     ap.add_argument("--print-config", action="store_true", help="print the config the run would use and exit")
     ap.add_argument("--quiet", action="store_true", help="no progress on the terminal (metrics.jsonl is still written)")
+    ap.add_argument("--tensorboard", action="store_true",
+                    help="also write TensorBoard event files of the run into OUT/tensorboard "
+                         "(needs pip install 'hypejax[tensorboard]')")
     return ap
 
 
@@ -130,6 +133,11 @@ def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: st
         config = presets.overlay(config, changes)
     except (KeyError, ValueError, TypeError) as e:
         ap.error(f"--set: {e.args[0] if e.args else e}")
+    if getattr(args, "tensorboard", False):
+        try:
+            import tensorboardX  # noqa: F401
+        except ImportError:
+            ap.error("--tensorboard needs tensorboardX: pip install 'hypejax[tensorboard]'")
     base = Path("runs") / f"{env_key}{'-quick' if args.quick else ''}"
     if args.seeds is None:
         out = args.out if args.out is not None else base.with_name(f"{base.name}-seed{args.seed}")
@@ -381,6 +389,8 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
             "key": np.asarray(k_test).tolist(), "random_policy": not h.depth}
     res = write_results(out, method, env_key, args.seed, result, test_score, test_games, score_metric,
                         grading, time.perf_counter() - t0, test, f"loop's score {loop_unit(config)}")
+    if args.tensorboard:
+        runs.write_tensorboard(out)
     if not args.quiet:
         print(f"[{env_key}] {result.reason or 'stopped'}: {result.frames} frames, test score {test_score:.3f} "
               f"({score_metric}); wrote {out}/results.md, results.json, learning_curve.png, objects.png, policy.gif",

@@ -27,7 +27,7 @@ import numpy as np
 
 from hypejax import checkpoint
 
-__all__ = ["RunDir", "LOG_NAME", "to_json"]
+__all__ = ["RunDir", "LOG_NAME", "to_json", "write_tensorboard"]
 
 LOG_NAME = "metrics.jsonl"
 RUN_KEYS = ("config_hash", "env", "key")
@@ -144,3 +144,45 @@ class RunDir:
         log.write_text("".join(line + "\n" for line in lines))
         self.log = [json.loads(line) for line in lines]
         return tree, last.name, meta
+
+
+def write_tensorboard(run_dir: str | Path, logdir: str | Path | None = None) -> Path:
+    """TensorBoard event files of a run (needs the ``tensorboard`` extra,
+    ``pip install hypejax[tensorboard]``): every inner curve of
+    ``curves/NN_stage.npz`` as ``NN_stage/<name>/<metric>`` against its
+    generation or update (a curve per option ``.../option<k>`` for
+    ``[K, G]`` arrays), and every numeric field of the decision log as
+    ``loop/<event>/<field>`` against the stage index. Returns ``logdir``
+    (default ``run_dir/tensorboard``, replaced); view with
+    ``tensorboard --logdir <it>``."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise ImportError("write_tensorboard needs tensorboardX: pip install 'hypejax[tensorboard]'") from None
+    run_dir = Path(run_dir)
+    if not (run_dir / LOG_NAME).is_file():
+        raise FileNotFoundError(f"{run_dir} holds no run ({LOG_NAME} is missing)")
+    logdir = Path(logdir) if logdir is not None else run_dir / "tensorboard"
+    shutil.rmtree(logdir, ignore_errors=True)
+    w = SummaryWriter(str(logdir))
+    try:
+        for f in sorted((run_dir / "curves").glob("*.npz")):
+            with np.load(f) as z:
+                for key in z.files:
+                    a = np.asarray(z[key], np.float64)
+                    rows = [("", a)] if a.ndim == 1 else [(f"/option{k}", r) for k, r in enumerate(a.reshape(len(a), -1))]
+                    for suffix, r in rows:
+                        for step, v in enumerate(r):
+                            if np.isfinite(v):
+                                w.add_scalar(f"{f.stem}/{key}{suffix}", float(v), step)
+        for line in (run_dir / LOG_NAME).read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            for k, v in rec.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "stage" and np.isfinite(v):
+                    w.add_scalar(f"loop/{rec.get('event')}/{k}", float(v), int(rec.get("stage", 0)))
+    finally:
+        w.close()
+    return logdir

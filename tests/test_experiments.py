@@ -49,9 +49,28 @@ def check_artifacts(out, env_key: str, metric: str) -> dict:
     return res
 
 
+def read_tensorboard(logdir):
+    """``{tag: [(step, value), ...]}`` of the event files in ``logdir`` (TFRecord framing)."""
+    import struct as st
+
+    from tensorboardX.proto import event_pb2
+
+    out = {}
+    for f in sorted(logdir.glob("events.out.tfevents.*")):
+        data, i = f.read_bytes(), 0
+        while i < len(data):
+            (n,) = st.unpack("<Q", data[i:i + 8])
+            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            for v in ev.summary.value:
+                out.setdefault(v.tag, []).append((ev.step, v.simple_value))
+    return out
+
+
 def test_breakout_quick_partial(tmp_path):
     out = tmp_path / "bo"
-    res = breakout.main(["--quick", "--out", str(out), "--max-stages", "2", "--test-games", "2", "--quiet"])
+    res = breakout.main(["--quick", "--out", str(out), "--max-stages", "2", "--test-games", "2", "--quiet",
+                         "--tensorboard"])
     assert [s["name"] for s in res["stages"]] == ["random", "discover_actions"]
     check_artifacts(out, "breakout", breakout.SCORE_METRIC)
     # The discovered object is graded against ground truth after the loop.
@@ -62,6 +81,12 @@ def test_breakout_quick_partial(tmp_path):
     curves = np.load(out / "curves" / "01_discover_actions.npz")
     assert curves["discovery/best_loss"].shape == (disc["generations"],)
     assert np.isfinite(curves["discovery/best_f1"]).all()
+    # ... and in TensorBoard, one scalar per generation.
+    scalars = read_tensorboard(out / "tensorboard")
+    tb = scalars["01_discover_actions/discovery/best_loss"]
+    np.testing.assert_allclose([v for _, v in tb], curves["discovery/best_loss"], rtol=1e-6)
+    assert [s for s, _ in tb] == list(range(disc["generations"]))
+    assert "loop/random_data/random_score" in scalars
     # The test score again, from the run directory alone (hypejax.load_policy).
     check_test_score_reproduced(out)
     with pytest.raises(ValueError, match="option must be an int in"):
