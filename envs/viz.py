@@ -201,3 +201,36 @@ def overlay_points(
                 if 0 <= r < h and 0 <= c < w:
                     rgb[i, r, c] = colors[j]
     return rgb
+
+
+def overlay_choices(frames: Any, chosen: Any, counts: Sequence[int], cell: int = 3,
+                    colors: Sequence[tuple[int, int, int]] | None = None) -> np.ndarray:
+    """Mark which option each level holds, on every frame: returns uint8
+    ``[T, H, W, 3]`` (a new array).
+
+    ``chosen``: int ``[T, L]``, the option held at each of L levels (row 0
+    drawn on top); ``counts``: the L option counts. Row l is a strip of
+    ``counts[l]`` cells of ``cell`` px in the top-left corner, the held one
+    filled in ``colors[l]`` (default :data:`PALETTE`), the others dark grey.
+    A value outside ``[0, counts[l])`` lights no cell.
+    """
+    rgb = to_uint8_frames(frames).copy()
+    t, h, w, _ = rgb.shape
+    ch = np.asarray(chosen)
+    if ch.ndim != 2 or ch.shape[0] != t or ch.shape[1] != len(counts):
+        raise ValueError(f"chosen must have shape [T={t}, L={len(counts)}], got {ch.shape}")
+    if any(int(c) < 1 for c in counts):
+        raise ValueError(f"counts must be >= 1, got {list(counts)}")
+    if colors is None:
+        colors = [PALETTE[i % len(PALETTE)] for i in range(len(counts))]
+    step = cell + 1
+    for lvl, n in enumerate(counts):
+        r0 = 1 + lvl * step
+        for j in range(int(n)):
+            c0 = 1 + j * step
+            if r0 + cell > h or c0 + cell > w:
+                break
+            on = ch[:, lvl] == j
+            rgb[:, r0:r0 + cell, c0:c0 + cell] = np.where(on[:, None, None, None], np.asarray(colors[lvl], np.uint8),
+                                                          np.uint8(60))
+    return rgb

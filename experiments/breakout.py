@@ -104,6 +104,9 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     ap.add_argument("--test-games", type=cli.count(1), default=None, help="games/episodes of the final test")
     ap.add_argument("--print-config", action="store_true", help="print the config the run would use and exit")
     ap.add_argument("--quiet", action="store_true", help="no progress on the terminal (metrics.jsonl is still written)")
+    ap.add_argument("--baselines", type=Path, default=Path("runs/baselines"), metavar="DIR",
+                    help="draw the test scores of the baseline runs under DIR (experiments.baselines) on "
+                         "learning_curve.png (default: runs/baselines; nothing when absent)")
     ap.add_argument("--tensorboard", action="store_true",
                     help="also write TensorBoard event files of the run into OUT/tensorboard "
                          "(needs pip install 'hypejax[tensorboard]')")
@@ -213,14 +216,17 @@ def loop_unit(config: loop.HyPEConfig) -> str:
 
 
 def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, config: loop.HyPEConfig | None = None,
-               test_score: float | None = None, test_label: str = "final test") -> None:
+               test_score: float | None = None, test_label: str = "final test",
+               references: list[dict] | None = None) -> None:
     """Extrinsic score against all frames used (log x, as the paper's Fig. 5).
 
     Left axis: the loop's own scoring after each addition, in its unit (per
     ``score_steps`` steps with the "evaluation" stop rule, per capped episode
     with "score"), random play first, the stop threshold, a named line where
     each level was added. Right axis: the final test score (``ylabel``, e.g.
-    blocks per 5-ball game), a marker at the frames the loop used."""
+    blocks per 5-ball game), a marker at the frames the loop used, and
+    ``references`` in the same unit (``{"label", "frames", "score"}``: the
+    paper's figure, baselines' test scores, :func:`references_for`)."""
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -246,12 +252,21 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, con
             ax.axvline(c, color="grey", lw=0.6, ls=":")
             ax.text(c, ax.get_ylim()[1], s["name"].removeprefix("evaluate_"), rotation=90, va="top", ha="right",
                     fontsize=7, color="grey")
-    if test_score is not None and np.isfinite(test_score):
+    refs = [r for r in (references or []) if np.isfinite(r["score"])]
+    if (test_score is not None and np.isfinite(test_score)) or refs:
         ax2 = ax.twinx()
-        handles += ax2.plot([max(result.frames, 1)], [test_score], "*", ms=14, color="#D55E00",
-                            label=f"{test_label}: {test_score:.1f}")
+        top = 1e-6
+        if test_score is not None and np.isfinite(test_score):
+            handles += ax2.plot([max(result.frames, 1)], [test_score], "*", ms=14, color="#D55E00",
+                                label=f"{test_label}: {test_score:.1f}")
+            top = max(top, test_score)
+        markers = "XPDvs^<>"
+        for i, r in enumerate(refs):
+            handles += ax2.plot([max(r["frames"], 1)], [r["score"]], markers[i % len(markers)], ms=8,
+                                color="black" if i == 0 else "#999999", label=f"{r['label']}: {r['score']:.1f}")
+            top = max(top, r["score"])
         ax2.set_ylabel(ylabel, color="#D55E00")
-        ax2.set_ylim(0, max(test_score * 1.15, 1e-6))
+        ax2.set_ylim(0, top * 1.15)
     ax.set_xscale("log")
     ax.set_xlabel("frames (every env frame any stage used)")
     ax.set_title(title)
@@ -259,6 +274,31 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, con
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+# The paper's figure, the reference every Breakout curve is drawn against.
+PAPER_REFERENCE = {"breakout": {"label": "paper: HyPE", "frames": 55_500, "score": 244.0}}
+
+
+def references_for(env_key: str, baselines: Path | None) -> list[dict]:
+    """Test-score references for ``env_key``'s learning curve: the paper's
+    figure, then the median test score and frames of each baseline method
+    whose ``results.json`` lies under ``baselines`` (e.g. ``runs/baselines``
+    from :mod:`experiments.baselines`; none when absent)."""
+    from experiments import compare
+
+    refs = [dict(PAPER_REFERENCE[env_key])] if env_key in PAPER_REFERENCE else []
+    if baselines is None or not Path(baselines).is_dir():
+        return refs
+    results, _ = compare.load_results([baselines])
+    by: dict[str, list[dict]] = {}
+    for r in results:
+        if r["env"] == env_key and not r["method"].startswith("HyPE"):
+            by.setdefault(r["method"], []).append(r)
+    for method, rs in sorted(by.items()):
+        refs.append({"label": f"{method} (n={len(rs)}, median)", "frames": float(np.median([r["frames"] for r in rs])),
+                     "score": float(np.median([r["score"] for r in rs]))})
+    return refs
 
 
 def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, tracked: list, path: Path,
@@ -383,7 +423,7 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     viz.frames_to_gif(shown, out / "policy.gif")
     write_objects_picture(roll, result, tracked, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric, config, test_score,
-               f"final test ({test_games} games)")
+               f"final test ({test_games} games)", references_for(env_key, args.baselines))
     grading = grade_extractors(config.env_name, config.env_overrides, result, k_grade, 500)
     test = {"option": int(opt), "greedy": bool(config.score_greedy), "steps": int(test_steps),
             "key": np.asarray(k_test).tolist(), "random_policy": not h.depth}

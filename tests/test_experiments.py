@@ -264,3 +264,19 @@ def test_help_is_plain_text_with_the_defaults(mod, capsys):
     if mod in ("breakout", "pusher"):
         assert "--seeds LIST" in text and "(default: 0)" in text and "with --quick)" in text
         assert "(default: None)" not in text and "(default: False)" not in text
+
+
+def test_learning_curve_references_are_the_paper_and_the_baselines(tmp_path):
+    from experiments import baselines as bl
+
+    for seed, (frames, score) in enumerate([(100_000, 2.0), (100_000, 4.0), (120_000, 9.0)]):
+        bl.write_results({"method": "PPO-pixels", "env": "breakout", "seed": seed, "frames": frames, "score": score,
+                          "score_metric": "blocks per 5-ball game", "curve": [[frames, score]]},
+                         tmp_path / f"ppo{seed}")
+    bl.write_results({"method": "Random", "env": "pusher", "seed": 0, "frames": 0, "score": 0.0,
+                      "score_metric": "success rate", "curve": []}, tmp_path / "rnd")
+    refs = breakout.references_for("breakout", tmp_path)
+    assert refs == [{"label": "paper: HyPE", "frames": 55_500, "score": 244.0},
+                    {"label": "PPO-pixels (n=3, median)", "frames": 100_000.0, "score": 4.0}]
+    assert breakout.references_for("pusher", tmp_path / "absent") == []
+    assert [r["label"] for r in breakout.references_for("pusher", tmp_path)] == ["Random (n=1, median)"]

@@ -141,3 +141,17 @@ def test_rollout_frames_and_images(tmp_path):
         rollout_frames(env, jax.random.PRNGKey(0), None, 0)
     with pytest.raises(TypeError, match="Environment"):
         rollout_frames("Pusher", jax.random.PRNGKey(0), None, 3)
+
+
+def test_overlay_choices_lights_the_held_option_of_each_level():
+    from envs import viz
+
+    frames = np.zeros((2, 84, 84), np.uint8)
+    out = viz.overlay_choices(frames, [[1, 0, 3], [0, 2, 9]], [2, 3, 4])
+    cell = lambda t, lvl, j: out[t, 1 + 4 * lvl: 4 + 4 * lvl, 1 + 4 * j: 4 + 4 * j]
+    assert (cell(0, 0, 1) == viz.PALETTE[0]).all() and (cell(0, 0, 0) == 60).all()
+    assert (cell(1, 1, 2) == viz.PALETTE[1]).all() and (cell(1, 1, 0) == 60).all()
+    assert all((cell(1, 2, j) == 60).all() for j in range(4))  # 9 is not an option of that level
+    assert (out[:, 20:] == 0).all() and frames.sum() == 0  # the picture below is untouched, the input too
+    with pytest.raises(ValueError, match="shape"):
+        viz.overlay_choices(frames, [[1, 0]], [2, 3])
