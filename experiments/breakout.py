@@ -16,7 +16,9 @@ decided by the paper's tests) and writes to the run directory:
 * ``learning_curve.png``   the loop's score per added level and the final test score
                            against frames (log x, as the paper),
 * ``objects.png``          the discovered objects marked on sample frames,
-* ``policy.gif``           the final policy playing, the tracked objects marked,
+* ``policy.gif``           the final policy playing, the tracked objects marked and, top
+                           left, the option each level holds (a row per level, the top
+                           level first, the primitive action last),
 * ``results.md``           a results table, ``results.json`` (shared schema; ``test``
                            records how the test score was measured, which
                            ``hypejax.load_policy`` reads).
@@ -420,6 +422,13 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     # The tracked objects marked on every frame (colours as in objects.png).
     tracked = [perception.positions(o["perception"], roll.obs) for o in result.objects]
     shown = viz.overlay_points(roll.rendered, np.stack(tracked, axis=1)) if tracked else roll.rendered
+    if h.depth:
+        # Top-left, one row per level from the top: the option each level holds.
+        chains = np.concatenate([np.full((len(roll), 1), opt), np.asarray(roll.choices)[:, ::-1]], axis=1)
+        counts = [lvl.num_options for lvl in reversed(h.levels)] + [h.num_primitives]
+        # Each level's row in the colour of the object it moves (as the tracked marks).
+        colours = [viz.PALETTE[i % len(viz.PALETTE)] for i in reversed(range(h.depth))] + [(255, 255, 255)]
+        shown = viz.overlay_choices(shown, chains, counts, colors=colours)
     viz.frames_to_gif(shown, out / "policy.gif")
     write_objects_picture(roll, result, tracked, out / "objects.png")
     plot_curve(result, out / "learning_curve.png", title, score_metric, config, test_score,

@@ -717,7 +717,10 @@ def _decode(spec: Any, arrays: Mapping[str, np.ndarray]) -> Any:
         if not isinstance(fields, dict):
             raise CheckpointError(f"malformed tree spec: fields of {name} is not an object")
         want = _init_fields(cls)
-        if set(fields) != set(want):
+        # A field added since (with a default) takes its default; any other difference is refused.
+        defaulted = {f.name for f in dataclasses.fields(cls)
+                     if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
+        if not set(fields) <= set(want) or not set(want) - set(fields) <= defaulted:
             raise CheckpointError(
                 f"checkpoint's {name} has fields {sorted(fields)}, the class has {sorted(want)}: it was "
                 "written by another version of this code"

@@ -59,6 +59,10 @@ class Dataset:
             ground-truth (row, col) centres from ``env.true_positions``.
             TESTS AND EVALUATION ONLY: the HyPE pipeline never asks for it.
         rendered: None, or (``render=True``) the env's rendered frames [T, H, W].
+        choices: None, or (a policy with ``choices``, e.g. :class:`HoldOption`)
+            int32[T, depth]: after step t, the option each level of the
+            hierarchy holds (``HState.choice``: column 0 the primitive level 1
+            chose, column depth-1 the option the top level chose).
     """
 
     obs: Any
@@ -69,6 +73,7 @@ class Dataset:
     reward: Any
     true_pos: Any = None
     rendered: Any = None
+    choices: Any = None
 
     def __len__(self) -> int:
         return int(np.shape(self.actions)[0])
@@ -151,8 +156,9 @@ def scan(env: Environment, env_params: Any, key: jax.Array, num_frames: int, pol
     ``policy`` (hashable, static) has ``init(params, obs) -> carry``,
     ``act(params, keys, obs, carry) -> (action, option, carry)`` (``keys``:
     four PRNG keys of this step) and ``reset(params, obs, carry) -> carry``
-    (applied after an episode ends); ``policy_params`` is its pytree (e.g. the
-    hierarchy). Each step's key splits into five: four for ``act``, one for
+    (applied after an episode ends), and optionally ``choices(params, carry)
+    -> int32[L]`` (recorded as ``Dataset.choices``); ``policy_params`` is its
+    pytree (e.g. the hierarchy). Each step's key splits into five: four for ``act``, one for
     ``env.step``. ``truth`` / ``render`` also record ``env.true_positions`` /
     ``env.render`` of the state before each step. Returns a numpy :class:`Dataset`."""
     if not isinstance(num_frames, (int, np.integer)) or isinstance(num_frames, bool) or num_frames < 1:
@@ -170,6 +176,7 @@ def _scan_jit(env, env_params, key, num_frames, policy, pp, truth, render):
         obs, state, pc = c
         ks = jax.random.split(k, 5)
         a, opt, pc2 = policy.act(pp, tuple(ks[:4]), obs, pc)
+        held = policy.choices(pp, pc2) if hasattr(policy, "choices") else None
         a = jnp.asarray(a, jnp.int32)
         obs2, state2, r, term, trunc, info = env.step(ks[4], state, a, env_params)
         done = term | trunc
@@ -177,7 +184,8 @@ def _scan_jit(env, env_params, key, num_frames, policy, pp, truth, render):
         out = Dataset(obs=obs, actions=a, options=jnp.asarray(opt, jnp.int32), done=done,
                       life_lost=jnp.asarray(info.get("life_lost", False), bool), reward=r,
                       true_pos=env.true_positions(state) if truth else None,
-                      rendered=env.render(state, env_params) if render else None)
+                      rendered=env.render(state, env_params) if render else None,
+                      choices=held)
         return (obs2, state2, pc2), out
 
     _, out = jax.lax.scan(body, (obs, state, policy.init(pp, obs)), jax.random.split(key, num_frames))
@@ -313,6 +321,9 @@ class HoldOption:
 
     def reset(self, h: hi.Hierarchy, obs: jax.Array, hs: Any) -> Any:
         return hi.init_hstate(h, obs)
+
+    def choices(self, h: hi.Hierarchy, hs: Any) -> jax.Array:
+        return hs.choice
 
 
 def play(env: Environment, env_params: Any, key: jax.Array, h: hi.Hierarchy, option: int, num_steps: int,

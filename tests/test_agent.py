@@ -124,3 +124,13 @@ def check_test_score_reproduced(out):
     got = drive(policy, env, params, key, res["test"]["games"], res["test"]["steps"])
     assert got == pytest.approx(res["score"], abs=1e-5)
     return res
+
+
+def test_play_records_the_choice_each_level_holds():
+    env, params = envs.make("Pusher")
+    h = _pusher_hierarchy()
+    roll = rollouts.play(env, params, jax.random.PRNGKey(4), h, 2, 30)
+    assert roll.choices.shape == (30, 1)
+    # Level 1's choice is the primitive action taken.
+    np.testing.assert_array_equal(roll.choices[:, 0], roll.actions)
+    assert rollouts.record(env, params, jax.random.PRNGKey(4), 30, h, 3.0).choices is None

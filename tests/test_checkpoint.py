@@ -585,3 +585,25 @@ def test_register():
         ckpt.register(int)
     with pytest.raises(TypeError, match="dataclass"):
         ckpt.register(_Config(width=1, rates=()))  # an instance, not a class
+
+
+def _edit_spec(directory, edit):
+    """Apply ``edit`` to the tree spec in the manifest (re-hashed)."""
+    _rewrite_manifest(directory, lambda d: edit(d["metadata"][ckpt.TREE_KEY]))
+
+
+def test_a_field_added_since_with_a_default_takes_it_others_are_refused(tmp_path):
+    ckpt.save_tree(tmp_path / "c", _Config(3, (1.0,), scale=2.0))
+    # An older version of _Config had no "scale": its checkpoint still loads.
+    _edit_spec(tmp_path / "c", lambda spec: spec["fields"].pop("scale"))
+    tree, _ = ckpt.load_tree(tmp_path / "c")
+    assert tree == _Config(3, (1.0,))
+    # A required field missing, or a field the class no longer has: refused.
+    ckpt.save_tree(tmp_path / "d", _Config(3, (1.0,)))
+    _edit_spec(tmp_path / "d", lambda spec: spec["fields"].pop("width"))
+    with pytest.raises(ckpt.CheckpointError, match="another version of this code"):
+        ckpt.load_tree(tmp_path / "d")
+    ckpt.save_tree(tmp_path / "e", _Config(3, (1.0,)))
+    _edit_spec(tmp_path / "e", lambda spec: spec["fields"].update(colour=None))
+    with pytest.raises(ckpt.CheckpointError, match="another version of this code"):
+        ckpt.load_tree(tmp_path / "e")
