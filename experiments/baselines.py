@@ -511,7 +511,7 @@ def write_results(res: dict, run_dir: Path) -> Path:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / "results.json"
-    path.write_text(json.dumps(res, indent=1, allow_nan=True))
+    path.write_text(json.dumps(cli.strict_json(res), indent=1, allow_nan=False))
     return path
 
 

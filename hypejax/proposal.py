@@ -407,6 +407,20 @@ class RewardProposalConfig:
     tol: float = 0.5
     min_precision: float = 0.5
 
+    def __post_init__(self) -> None:
+        def finite(v):
+            return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and np.isfinite(v)
+
+        if not (finite(self.eps_prox) and self.eps_prox > 0):
+            raise ValueError(f"RewardProposalConfig.eps_prox must be a finite number > 0 (px), got {self.eps_prox!r}")
+        if not (isinstance(self.min_count, (int, np.integer)) and not isinstance(self.min_count, bool)
+                and self.min_count >= 1):
+            raise ValueError(f"RewardProposalConfig.min_count must be an int >= 1, got {self.min_count!r}")
+        if not (finite(self.tol) and self.tol > 0):
+            raise ValueError(f"RewardProposalConfig.tol must be a finite number > 0, got {self.tol!r}")
+        if not (finite(self.min_precision) and 0 <= self.min_precision <= 1):
+            raise ValueError(f"RewardProposalConfig.min_precision must lie in [0, 1], got {self.min_precision!r}")
+
 
 def reward_changepoints(reward: Any, dones: Any | None = None) -> np.ndarray:
     """Changepoints of the abstract reward object: bool[T].

@@ -218,3 +218,11 @@ def test_compare_reads_a_loop_curve_in_its_own_unit_by_the_test_score(tmp_path):
     cmp.main(["--runs", str(tmp_path), "--plot", str(png)])
     from PIL import Image
     assert Image.open(png).size[0] > 300
+
+
+def test_baseline_results_json_is_strict(tmp_path):
+    res = {"method": "Random", "env": "pusher", "seed": 0, "frames": 10, "score": float("nan"),
+           "score_metric": "success rate", "curve": [[5, float("inf")]]}
+    text = bl.write_results(res, tmp_path / "r").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text)["score"] is None

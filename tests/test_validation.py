@@ -166,3 +166,12 @@ def test_evaluation_config_refuses_bad_layer_widths(hidden):
     with pytest.raises(ValueError, match="EvaluationConfig.mlp_hidden"):
         EvaluationConfig(mlp_hidden=hidden)
     EvaluationConfig(mlp_hidden=())
+
+
+@pytest.mark.parametrize("field,value", [("eps_prox", 0.0), ("eps_prox", math.nan), ("min_count", 0),
+                                         ("min_count", 1.5), ("tol", -1.0), ("min_precision", 1.5)])
+def test_reward_proposal_config_refuses_bad_values(field, value):
+    from hypejax.proposal import RewardProposalConfig
+
+    with pytest.raises(ValueError, match=f"RewardProposalConfig.{field}"):
+        RewardProposalConfig(**{field: value})
