@@ -84,7 +84,10 @@ def test_random_score_matches_direct_measurement():
 
 def test_base_cmaes_beats_random_on_breakout():
     cfg = bl.BaselineConfig(budget=20_000, test_games=16, test_steps=1000)  # the default learner
-    base = bl.run_cmaes("breakout", jax.random.PRNGKey(0), cfg)
+    # The median of three seeds: a single search can stall (seed 0 did on jax
+    # 0.10.0 and not on 0.10.2: 2.4 against 24.6 blocks), the learner does not.
+    runs = [bl.run_cmaes("breakout", jax.random.PRNGKey(s), cfg) for s in range(3)]
+    base = sorted(runs, key=lambda r: r["score"])[1]
     rnd = bl.run_random("breakout", jax.random.PRNGKey(0), cfg)
     # Frames are experience (steps up to each game's end); generations run
     # until the budget is spent, the last one at most 11 x 1 x 200 past it.
