@@ -413,6 +413,10 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     # Final test: the best top option held for whole episodes.
     h = result.hierarchy
     opt = best_option(result)
+    if not args.quiet:
+        what = f"top option {opt} of level {h.depth}" if h.depth else "random play"
+        print(f"[{env_key}] final test: {test_games} episodes of {what} (<= {test_steps} steps each), then the "
+              "pictures and the ground-truth grading", flush=True)
     if h.depth:
         sub = rollouts.score_options(env, env_params, k_test, h, test_games, test_steps, greedy=config.score_greedy)
         test_score = float(sub[opt])
