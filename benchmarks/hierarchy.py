@@ -29,6 +29,7 @@ import time
 import jax
 import numpy as np
 
+from experiments import cli
 from experiments import perfect_perception as pp
 
 PAPER = {
@@ -93,14 +94,13 @@ def table(env: str, rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> str:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=cli.plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", choices=("breakout", "pusher"), default="breakout")
-    ap.add_argument("--seeds", default="0,1,2,3,4", help="comma-separated seeds")
-    ap.add_argument("--games", type=int, default=8, help="Breakout test games per seed")
+    ap.add_argument("--seeds", type=cli.seed_list, default=(0, 1, 2, 3, 4), metavar="LIST",
+                    help="seeds, e.g. 0-4 or 0,2 (default: 0-4)")
+    ap.add_argument("--games", type=cli.count(1), default=8, help="Breakout test games per seed")
     args = ap.parse_args(argv)
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    if not seeds:
-        raise SystemExit("--seeds: give at least one seed")
+    seeds = list(args.seeds)
     print(f"# HyPE with perfect perception: {args.env}; {platform.processor() or platform.machine()}, "
           f"{jax.device_count()} device(s), jax {jax.__version__}, {time.strftime('%Y-%m-%d')}")
     out = table(args.env, run(args.env, seeds, args.games))

@@ -291,7 +291,7 @@ def learn_breakout_hierarchy(key: jax.Array, config: PipelineConfig | None = Non
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=cli.plain(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("env", choices=("breakout", "pusher"))
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=cli.count(0), default=0, help="PRNG seed (default: 0)")
     args = ap.parse_args(argv)
     learn = learn_breakout_hierarchy if args.env == "breakout" else learn_pusher_hierarchy
     _, report = learn(jax.random.PRNGKey(args.seed))
