@@ -22,6 +22,14 @@ test score, and writes one run directory ``OUT/<env>-<method>-s<seed>/`` with
   ``"breakout-features"``). On the pusher the same learner runs on the
   scaled state.
 * ``random``: uniformly random primitive actions.
+* ``brax-ppo-state``: brax's own PPO (``brax.training.agents.ppo``, the
+  ``brax`` extra) on the same scaled state through
+  :class:`envs.brax_env.BraxEnv`, with :mod:`hypejax.brax_compat`'s
+  categorical policy and the same sizes as ``ppo-state`` (8 envs x 128-step
+  unrolls per update, 4 epochs x 4 minibatches, 2x64 tanh MLPs, lr 2.5e-4,
+  entropy 0.01, clip 0.2, gamma 0.99, GAE 0.95, gradient clip 0.5): the
+  same learner in another library (truncated games: brax's own truncation
+  mask, where ``hypejax.ppo`` bootstraps from the final observation).
 
 Scores: Breakout: blocks hit per 5-ball game (the paper's metric; a game also
 ends at the test cap ``test_steps``). Pusher: success rate (fraction of
@@ -36,7 +44,8 @@ frames of played games); generations run until ``budget`` frames of that
 experience are spent, so the last one can overshoot it. Random: the frames
 of its test games. Test games are never counted.
 
-Curves: PPO: the mean return of training episodes finished in each update
+Curves: brax PPO: the mean return of its evaluation games (sampled actions,
+``num_evals`` points; those games are not counted as frames). PPO: the mean return of training episodes finished in each update
 (sampled actions). CMA-ES: each generation's score of the distribution mean
 (``center_fitness``, greedy, on games capped at ``episode_length`` steps).
 Random: the running mean over its games.
@@ -45,6 +54,7 @@ Random: the running mean over its games.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from dataclasses import dataclass, field, replace
@@ -94,7 +104,7 @@ RESULTS_SCHEMA = {
 }
 
 METHODS = {"ppo-pixels": "PPO-pixels", "ppo-state": "PPO-state", "cmaes": "Base-CMAES",
-           "random": "Random"}
+           "random": "Random", "brax-ppo-state": "brax-PPO-state"}
 ENVS = ("breakout", "pusher")
 SCORE_METRIC = {"breakout": "blocks per 5-ball game", "pusher": "success rate"}
 WRAP_KINDS = ("pixels", "scaled", "breakout-features")
@@ -280,6 +290,12 @@ class BaselineConfig:
         hidden=0, sigma0=1.0, common_random_numbers=False))
     cnn_channels: tuple[int, int, int] = (16, 32, 32)
     stack: int = 2
+    # brax.training.agents.ppo.train arguments: the sizes of ``ppo`` above in brax's terms.
+    brax_ppo: tuple = (("num_envs", 8), ("unroll_length", 128), ("batch_size", 2), ("num_minibatches", 4),
+                       ("num_updates_per_batch", 4), ("learning_rate", 2.5e-4), ("entropy_cost", 0.01),
+                       ("discounting", 0.99), ("gae_lambda", 0.95), ("clipping_epsilon", 0.2),
+                       ("max_grad_norm", 0.5), ("normalize_observations", False),
+                       ("num_evals", 8), ("num_eval_envs", 16))
 
     def __post_init__(self) -> None:
         for name in ("budget", "test_games", "test_steps", "stack"):
@@ -297,6 +313,11 @@ def quick_config(budget: int | None = None) -> BaselineConfig:
         es=ESConfig(population_size=10, num_generations=1, episodes_per_candidate=1,
                     episode_length=200, hidden=0, sigma0=1.0, common_random_numbers=False),
         cnn_channels=(8, 16, 16),
+        brax_ppo=(("num_envs", 4), ("unroll_length", 64), ("batch_size", 2), ("num_minibatches", 2),
+                  ("num_updates_per_batch", 2), ("learning_rate", 2.5e-4), ("entropy_cost", 0.01),
+                  ("discounting", 0.99), ("gae_lambda", 0.95), ("clipping_epsilon", 0.2), ("max_grad_norm", 0.5),
+                  ("normalize_observations", False), ("num_evals", 3),
+                  ("num_eval_envs", 4)),
     )
 
 
@@ -423,6 +444,39 @@ def run_ppo(env: str, key: jax.Array, config: BaselineConfig, pixels: bool, seed
                    test_games=config.test_games)
 
 
+def run_brax_ppo(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
+    """brax's PPO on the true state, through :class:`envs.brax_env.BraxEnv`."""
+    from hypejax import brax_compat
+
+    brax_compat.patch()
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from envs.brax_env import BraxEnv
+
+    t0 = time.perf_counter()
+    e, p = state_env(env, config.test_steps)
+    kw = dict(config.brax_ppo)
+    curve: list = []
+    k_train, k_test = jax.random.split(key)
+    make_policy, params, _ = brax_ppo.train(
+        BraxEnv(e, p), num_timesteps=int(config.budget), episode_length=int(config.test_steps),
+        seed=int(jax.random.randint(k_train, (), 0, 2**31 - 1)),
+        network_factory=functools.partial(brax_compat.make_discrete_ppo_networks,
+                                          policy_hidden_layer_sizes=(64, 64), value_hidden_layer_sizes=(64, 64)),
+        progress_fn=lambda n, m: curve.append((int(n), float(m["eval/episode_reward"]))), **kw)
+    frames = curve[-1][0] if curve else int(config.budget)
+    policy = make_policy(params, deterministic=False)
+
+    def act(key, obs):
+        return jnp.asarray(policy(obs, key)[0], jnp.int32)
+
+    scores, _ = evaluate_policy(e, p, act, k_test, config.test_games, config.test_steps)
+    scores = np.asarray(scores)
+    # brax evaluates before it trains: that point is random play at 0 frames.
+    return _result("brax-ppo-state", env, seed, int(frames), float(scores.mean()), curve,
+                   time.perf_counter() - t0, score_std=float(scores.std()), test_games=config.test_games)
+
+
 # Upper bound on CMA-ES generations (their metrics are preallocated).
 MAX_ES_GENERATIONS = 2000
 
@@ -475,6 +529,8 @@ def run_baseline(method: str, env: str, key: jax.Array, config: BaselineConfig,
         return run_random(env, key, config, seed)
     if method == "cmaes":
         return run_cmaes(env, key, config, seed)
+    if method == "brax-ppo-state":
+        return run_brax_ppo(env, key, config, seed)
     return run_ppo(env, key, config, pixels=method == "ppo-pixels", seed=seed)
 
 

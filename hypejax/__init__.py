@@ -10,7 +10,7 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBMODULES = (
-    "agent", "changepoints", "checkpoint", "data", "discovery", "es_policy", "evaluation", "extractors", "hierarchy",
+    "agent", "brax_compat", "changepoints", "checkpoint", "data", "discovery", "es_policy", "evaluation", "extractors", "hierarchy",
     "initializers", "interactions", "loop", "networks", "option_env", "perception", "ppo", "presets",
     "progress", "proposal", "rewards", "rollouts", "runs", "stages", "sweep",
 )

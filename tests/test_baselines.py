@@ -229,3 +229,12 @@ def test_baseline_results_json_is_strict(tmp_path):
     text = bl.write_results(res, tmp_path / "r").read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text)["score"] is None
+
+
+def test_brax_ppo_baseline_writes_a_valid_result(tmp_path):
+    pytest.importorskip("brax")
+    res = bl.run_baseline("brax-ppo-state", "breakout", jax.random.PRNGKey(0), bl.quick_config())
+    bl.validate_results(res)
+    assert res["method"] == "brax-PPO-state" and res["frames"] == 4096
+    # brax evaluates before training (0 frames) and after each epoch.
+    assert [f for f, _ in res["curve"]] == [0, 2048, 4096] and np.isfinite(res["score"])
