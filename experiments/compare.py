@@ -319,7 +319,10 @@ def plot_runs(results: list[dict], path: Path | str, title: str | None = None) -
             curves = [np.asarray(r["curve"], float).reshape(-1, 2) for r in runs if _comparable_curve(r)]
             curves = [c for c in curves if len(c)]
             if curves:
-                lo = max(1.0, min(c[0, 0] for c in curves))
+                # A point at 0 frames (an evaluation before training) is drawn at the first positive one.
+                pos = [f for c in curves for f in c[:, 0] if f > 0]
+                lo = min(pos) if pos else 1.0
+                curves = [np.column_stack([np.maximum(c[:, 0], lo), c[:, 1]]) for c in curves]
                 hi = max(c[-1, 0] for c in curves)
                 x = np.geomspace(lo, max(hi, lo * 1.0001), 200)
                 # Each run's score as a step function of frames (its last point before x).
