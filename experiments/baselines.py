@@ -30,6 +30,11 @@ test score, and writes one run directory ``OUT/<env>-<method>-s<seed>/`` with
   entropy 0.01, clip 0.2, gamma 0.99, GAE 0.95, gradient clip 0.5): the
   same learner in another library (truncated games: brax's own truncation
   mask, where ``hypejax.ppo`` bootstraps from the final observation).
+* ``brax-es``: brax's evolution strategy (``brax.training.agents.es``,
+  OpenAI-ES with antithetic noise) on the Base's features with a linear
+  categorical policy (:func:`hypejax.brax_compat.make_discrete_es_networks`),
+  population 5 x 2 on 200-step games like ``cmaes``; its step size and
+  learning rate are set, not tuned.
 
 Scores: Breakout: blocks hit per 5-ball game (the paper's metric; a game also
 ends at the test cap ``test_steps``). Pusher: success rate (fraction of
@@ -44,7 +49,7 @@ frames of played games); generations run until ``budget`` frames of that
 experience are spent, so the last one can overshoot it. Random: the frames
 of its test games. Test games are never counted.
 
-Curves: brax PPO: the mean return of its evaluation games (sampled actions,
+Curves: brax PPO and ES: the mean return of their evaluation games (sampled actions,
 ``num_evals`` points; those games are not counted as frames). PPO: the mean return of training episodes finished in each update
 (sampled actions). CMA-ES: each generation's score of the distribution mean
 (``center_fitness``, greedy, on games capped at ``episode_length`` steps).
@@ -104,7 +109,7 @@ RESULTS_SCHEMA = {
 }
 
 METHODS = {"ppo-pixels": "PPO-pixels", "ppo-state": "PPO-state", "cmaes": "Base-CMAES",
-           "random": "Random", "brax-ppo-state": "brax-PPO-state"}
+           "random": "Random", "brax-ppo-state": "brax-PPO-state", "brax-es": "brax-ES"}
 ENVS = ("breakout", "pusher")
 SCORE_METRIC = {"breakout": "blocks per 5-ball game", "pusher": "success rate"}
 WRAP_KINDS = ("pixels", "scaled", "breakout-features")
@@ -296,6 +301,10 @@ class BaselineConfig:
                        ("discounting", 0.99), ("gae_lambda", 0.95), ("clipping_epsilon", 0.2),
                        ("max_grad_norm", 0.5), ("normalize_observations", False),
                        ("num_evals", 8), ("num_eval_envs", 16))
+    # brax.training.agents.es.train arguments (``episode_length``: its games).
+    brax_es: tuple = (("population_size", 5), ("episode_length", 200), ("learning_rate", 0.1),
+                      ("perturbation_std", 0.5), ("num_evals", 8), ("num_eval_envs", 16),
+                      ("deterministic_eval", True))
 
     def __post_init__(self) -> None:
         for name in ("budget", "test_games", "test_steps", "stack"):
@@ -318,6 +327,8 @@ def quick_config(budget: int | None = None) -> BaselineConfig:
                   ("discounting", 0.99), ("gae_lambda", 0.95), ("clipping_epsilon", 0.2), ("max_grad_norm", 0.5),
                   ("normalize_observations", False), ("num_evals", 3),
                   ("num_eval_envs", 4)),
+        brax_es=(("population_size", 5), ("episode_length", 200), ("learning_rate", 0.1), ("perturbation_std", 0.5),
+                 ("num_evals", 3), ("num_eval_envs", 4), ("deterministic_eval", True)),
     )
 
 
@@ -477,6 +488,35 @@ def run_brax_ppo(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0
                    time.perf_counter() - t0, score_std=float(scores.std()), test_games=config.test_games)
 
 
+def run_brax_es(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
+    """brax's ES on the Base's features (Breakout) or the scaled state (pusher)."""
+    from hypejax import brax_compat
+
+    brax_compat.patch()
+    from brax.training.agents.es import train as brax_es
+
+    from envs.brax_env import BraxEnv
+
+    t0 = time.perf_counter()
+    e, p = state_env(env, config.test_steps, features=env == "breakout")
+    curve: list = []
+    k_train, k_test = jax.random.split(key)
+    make_policy, params, _ = brax_es.train(
+        BraxEnv(e, p), num_timesteps=int(config.budget), seed=int(jax.random.randint(k_train, (), 0, 2**31 - 1)),
+        network_factory=brax_compat.make_discrete_es_networks,
+        progress_fn=lambda n, m: curve.append((int(n), float(m["eval/episode_reward"]))), **dict(config.brax_es))
+    frames = curve[-1][0] if curve else int(config.budget)
+    policy = make_policy(params, deterministic=True)
+
+    def act(key, obs):
+        return jnp.asarray(policy(obs, key)[0], jnp.int32)
+
+    scores, _ = evaluate_policy(e, p, act, k_test, config.test_games, config.test_steps)
+    scores = np.asarray(scores)
+    return _result("brax-es", env, seed, int(frames), float(scores.mean()), curve,
+                   time.perf_counter() - t0, score_std=float(scores.std()), test_games=config.test_games)
+
+
 # Upper bound on CMA-ES generations (their metrics are preallocated).
 MAX_ES_GENERATIONS = 2000
 
@@ -531,6 +571,8 @@ def run_baseline(method: str, env: str, key: jax.Array, config: BaselineConfig,
         return run_cmaes(env, key, config, seed)
     if method == "brax-ppo-state":
         return run_brax_ppo(env, key, config, seed)
+    if method == "brax-es":
+        return run_brax_es(env, key, config, seed)
     return run_ppo(env, key, config, pixels=method == "ppo-pixels", seed=seed)
 
 

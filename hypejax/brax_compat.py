@@ -7,7 +7,8 @@
   axis named ``"i"`` (brax's pmap axis name, so its pmapped steps see the
   layout they expect and compile once). Remove it when a brax release after
   0.14.2 (upstream fixed the call) is the lowest we support.
-* :class:`Categorical` and :func:`make_discrete_ppo_networks`: brax ships no
+* :class:`Categorical`, :func:`make_discrete_ppo_networks` and
+  :func:`make_discrete_es_networks`: brax ships no
   distribution over discrete actions; this one lets brax PPO train on our
   discrete-action envs. It exposes ``loc`` / ``scale`` because brax's PPO
   loss logs them for every distribution (here: the logits' mean and spread).
@@ -22,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["device_put_replicated", "patch", "Categorical", "CategoricalDistribution", "make_discrete_ppo_networks"]
+__all__ = ["device_put_replicated", "patch", "Categorical", "CategoricalDistribution", "make_discrete_ppo_networks",
+           "make_discrete_es_networks"]
 
 
 def device_put_replicated(x: Any, devices: Sequence[jax.Device]) -> Any:
@@ -124,3 +126,21 @@ def make_discrete_ppo_networks(observation_size: Any, action_size: int, preproce
                                         hidden_layer_sizes=value_hidden_layer_sizes, activation=act)
     return ppo_networks.PPONetworks(policy_network=policy, value_network=value, parametric_action_distribution=dist)
 
+
+
+def make_discrete_es_networks(observation_size: Any, action_size: int, preprocess_observations_fn: Any = None,
+                              hidden_layer_sizes: Sequence[int] = (), activation: Any = None, **_: Any) -> Any:
+    """brax ``ESNetworks`` for discrete actions: an MLP (default: linear) to
+    ``action_size`` logits of a :func:`CategoricalDistribution`. Takes the
+    arguments brax's ``es.train`` passes a ``network_factory``."""
+    import flax.linen as nn
+    from brax.training import networks, types
+    from brax.training.agents.es import networks as es_networks
+
+    dist = CategoricalDistribution(action_size)
+    policy = networks.make_policy_network(
+        dist.param_size, observation_size,
+        preprocess_observations_fn=preprocess_observations_fn or types.identity_observation_preprocessor,
+        hidden_layer_sizes=tuple(hidden_layer_sizes), activation=activation or nn.tanh,
+        distribution_type="tanh_normal")
+    return es_networks.ESNetworks(policy_network=policy, parametric_action_distribution=dist)

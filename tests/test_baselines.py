@@ -231,10 +231,13 @@ def test_baseline_results_json_is_strict(tmp_path):
     assert json.loads(text)["score"] is None
 
 
-def test_brax_ppo_baseline_writes_a_valid_result(tmp_path):
+def test_brax_baselines_write_valid_results(tmp_path):
     pytest.importorskip("brax")
     res = bl.run_baseline("brax-ppo-state", "breakout", jax.random.PRNGKey(0), bl.quick_config())
     bl.validate_results(res)
     assert res["method"] == "brax-PPO-state" and res["frames"] == 4096
     # brax evaluates before training (0 frames) and after each epoch.
     assert [f for f, _ in res["curve"]] == [0, 2048, 4096] and np.isfinite(res["score"])
+    res = bl.run_baseline("brax-es", "breakout", jax.random.PRNGKey(0), bl.quick_config())
+    bl.validate_results(res)
+    assert res["method"] == "brax-ES" and res["frames"] >= 4096 and len(res["curve"]) == 3
