@@ -636,22 +636,23 @@ def _plot(results: list[dict], path: Path) -> None:
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=cli.plain(__doc__),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", choices=ENVS, default="breakout")
-    ap.add_argument("--budget", type=int, default=None, help="learning frames per method")
-    ap.add_argument("--methods", nargs="+", choices=sorted(METHODS),
-                    default=["random", "cmaes", "ppo-state", "ppo-pixels"])
+    ap.add_argument("--env", choices=ENVS, default="breakout", help="the domain (default: breakout)")
+    ap.add_argument("--budget", type=cli.count(1), default=None,
+                    help=f"learning frames per method (default: {BaselineConfig().budget:,}; "
+                         f"{quick_config().budget:,} with --quick)")
+    ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), metavar="METHOD",
+                    default=["random", "cmaes", "ppo-state", "ppo-pixels"],
+                    help=f"the baselines to run, of {', '.join(sorted(METHODS))} (default: random cmaes ppo-state "
+                         "ppo-pixels; the brax ones need the brax extra)")
     ap.add_argument("--seeds", type=cli.seed_list, default=(0,), metavar="LIST",
                     help="seeds, e.g. 0-4 or 0,3 (default: 0)")
     ap.add_argument("--quick", action="store_true", help="CPU smoke-test sizes")
-    ap.add_argument("--out", type=Path, default=Path("runs/baselines"))
-    ap.add_argument("--test-steps", type=int, default=None,
+    ap.add_argument("--out", type=Path, default=Path("runs/baselines"),
+                    help="where OUT/<env>-<method>-s<seed>/results.json go (default: runs/baselines)")
+    ap.add_argument("--test-steps", type=cli.count(1), default=None,
                     help="step cap of a game, in training and test (default: Breakout 20000, as "
                          "experiments.breakout's test; Pusher 5000, its episodes end at 300)")
     args = ap.parse_args(argv)
-    if args.budget is not None and args.budget < 1:
-        ap.error("--budget must be >= 1")
-    if args.test_steps is not None and args.test_steps < 1:
-        ap.error("--test-steps must be >= 1")
     config = quick_config(args.budget) if args.quick else BaselineConfig(
         budget=args.budget or BaselineConfig().budget,
         test_steps=args.test_steps or (20_000 if args.env == "breakout" else 5_000))

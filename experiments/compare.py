@@ -356,8 +356,8 @@ def plot_runs(results: list[dict], path: Path | str, title: str | None = None) -
 def main(argv: list[str] | None = None) -> str:
     ap = argparse.ArgumentParser(description=cli.plain(__doc__),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", type=Path, default=[Path("runs")],
-                    help="run directories (searched recursively for results.json)")
+    ap.add_argument("--runs", nargs="+", type=Path, default=[Path("runs")], metavar="DIR",
+                    help="run directories, searched recursively for results.json (default: runs)")
     ap.add_argument("--out", type=Path, default=None, help="also write the tables here")
     ap.add_argument("--plot", type=Path, default=None, metavar="FILE",
                     help="also draw score against frames over seeds (median and range) into FILE (.png)")

@@ -159,12 +159,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="the learning stage swept (default: ppo-pusher; ppo-cartpole with --quick)")
     ap.add_argument("--seeds", type=cli.seed_list, default=None, metavar="LIST",
                     help="seeds of every setting, e.g. 0-3 or 0,5 (default: 0-3; 0,1 with --quick)")
-    ap.add_argument("--timesteps", type=int, default=None, help="env steps per run")
+    ap.add_argument("--timesteps", type=cli.count(1), default=None,
+                    help="env steps per run (default: 200,000; 4,096 with --quick)")
     ap.add_argument("--quick", action="store_true", help="2x2 grid, tiny budget")
     ap.add_argument("--out", type=Path, default=None, help="run directory (default: runs/sweep-<stage>)")
     args = ap.parse_args(argv)
-    if args.timesteps is not None and args.timesteps < 1:
-        ap.error("--timesteps must be >= 1")
     seeds = args.seeds or ((0, 1) if args.quick else (0, 1, 2, 3))
     args.stage = args.stage or ("ppo-cartpole" if args.quick else "ppo-pusher")
     out_dir = args.out or Path("runs") / f"sweep-{args.stage}"
