@@ -81,7 +81,7 @@ __all__ = [
     "measure_options",
 ]
 
-LEARNERS = ("ppo", "es")
+LEARNERS = ("ppo", "es", "brax-ars")
 NETWORKS = ("mean_embedding", "mlp")
 ES_FITNESS = ("reward", "margin")
 
@@ -147,11 +147,16 @@ class EvaluationConfig:
 
     Attributes:
       learner: ``"ppo"`` (actor-critic, all K options trained together) or
-        ``"es"`` (CMA-ES, one search per option).
+        ``"es"`` (CMA-ES, one search per option), ``"brax-ars"`` (brax's
+        Augmented Random Search, one search per option, through
+        :class:`envs.brax_env.BraxEnv`; a linear argmax policy, so every
+        policy class tried must have ``hidden=0``; the ``brax`` extra).
       ppo, es: the learners' configurations (``es.hidden`` is the MLP width).
       option_env: the option MDP (switching period, E / C factors of Eq. 6).
       eps_causal: Eq. (8) threshold, in intrinsic reward per env step (>= 0:
         a learned option must do at least as well as random ones).
+      brax_ars: ``brax.training.agents.ars.train`` keyword arguments of the
+        ``"brax-ars"`` learner (a tuple of pairs).
       causal_test: False confirms every option with a finite measurement,
         skipping Eq. (8) (an ablation of the test; also how the loop's tests
         force a level to be added).
@@ -195,6 +200,10 @@ class EvaluationConfig:
     option_env: OptionEnvConfig = OptionEnvConfig()
     eps_causal: float = 0.05
     causal_test: bool = True
+    # brax.training.agents.ars.train arguments for learner "brax-ars" (its
+    # games are es.episode_length steps long; brax's evaluation games count as frames).
+    brax_ars: tuple = (("num_timesteps", 20_000), ("number_of_directions", 8), ("top_directions", 4),
+                       ("step_size", 0.02), ("exploration_noise_std", 0.1), ("num_evals", 2), ("num_eval_envs", 4))
     eval_envs: int = 8
     eval_steps: int = 200
     eval_greedy: bool = False
@@ -230,6 +239,15 @@ class EvaluationConfig:
                 isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in self.mlp_hidden)):
             raise ValueError(f"EvaluationConfig.mlp_hidden must be a tuple of layer widths >= 1, got "
                              f"{self.mlp_hidden!r}")
+        if self.learner == "brax-ars":
+            hidden = [self.es.hidden] + [r.hidden for r in self.es_ladder]
+            if any(h != 0 for h in hidden):
+                raise ValueError("learner 'brax-ars' learns a linear policy: es.hidden and every es_ladder "
+                                 f"class must have hidden=0, got {hidden}")
+            if not (isinstance(self.brax_ars, tuple) and all(isinstance(kv, tuple) and len(kv) == 2
+                                                             and isinstance(kv[0], str) for kv in self.brax_ars)):
+                raise TypeError(f"EvaluationConfig.brax_ars must be a tuple of (name, value) pairs, "
+                                f"got {self.brax_ars!r}")
         if self.es_fitness not in ES_FITNESS:
             raise ValueError(f"es_fitness must be one of {ES_FITNESS}, got {self.es_fitness!r}")
         if not isinstance(self.es_ladder, tuple) or not all(isinstance(r, PolicyClass) for r in self.es_ladder):
@@ -545,7 +563,7 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
         progs["train"] = jax.jit(es)
     progs["net"] = net
     # CMA-ES optimised the argmax policy: measure what it optimised.
-    greedy = config.eval_greedy or (config.learner == "es" and config.es.greedy)
+    greedy = config.eval_greedy or (config.learner == "es" and config.es.greedy) or config.learner == "brax-ars"
 
     def measure(key, oparams, params, use_random):
         return measure_options(
@@ -660,7 +678,10 @@ def learn_option_set(
             )
             progs = _programs(env, rcfg, _OEnvKey(oenv))
             k_i = k_train if i == 0 else jax.random.fold_in(k_train, i)
-            p_i, m_i, f_i = _train_es_heads(progs, k_i, oparams, hypotheses.num, config)
+            if config.learner == "brax-ars":
+                p_i, m_i, f_i = _train_brax_ars_heads(oenv, k_i, oparams, hypotheses.num, inputs, config)
+            else:
+                p_i, m_i, f_i = _train_es_heads(progs, k_i, oparams, hypotheses.num, config)
             r_l, h_l, x_l, n_l = progs["measure"](k_eval, oparams, p_i, jnp.bool_(False))
             if r_random is None:
                 # The random policy ignores the head: measured once for all rungs.
@@ -701,6 +722,59 @@ def learn_option_set(
         eval_frames=int(eval_frames), wall_time=time.perf_counter() - t0,
         reason=reason, name=config.name, ladder=tuple(ladder),
     )
+
+
+def _train_brax_ars_heads(oenv: OptionEnv, key: jax.Array, oparams: OptionEnvParams, K: int,
+                          inputs: tuple | None, config: EvaluationConfig) -> tuple[Any, dict, int]:
+    """K independent brax ARS searches (one per option, on that option's MDP
+    through :class:`envs.brax_env.BraxEnv`), their linear policies as the
+    ``ESOptionMLP(hidden=0, inputs)`` heads of an ``OptionSetPolicy`` (the
+    same argmax of ``W x``); returns the stacked params, per-option metrics
+    (brax's evaluation return at each evaluation) and the frames: every
+    experienced training step plus brax's evaluation games."""
+    from hypejax import brax_compat
+
+    brax_compat.patch()
+    from brax.envs.base import Wrapper
+    from brax.training.agents.ars import train as brax_ars
+
+    from envs.brax_env import BraxEnv
+
+    idx = None if inputs is None else jnp.asarray(feature_indices(inputs))
+
+    class _Inputs(Wrapper):
+        # The head sees only the selected features, as ESOptionMLP(inputs=...) does.
+        def reset(self, rng):
+            st = self.env.reset(rng)
+            return st.replace(obs=st.obs[..., idx])
+
+        def step(self, state, action):
+            st = self.env.step(state, action)
+            return st.replace(obs=st.obs[..., idx])
+
+        @property
+        def observation_size(self):
+            return int(idx.shape[0])
+
+    fixed = _FixedOption(oenv, features_only=True, margin=config.es_fitness == "margin")
+    kw = dict(config.brax_ars)
+    A = oenv.num_actions
+    heads, curves, frames = [], [], 0
+    for k, kk in enumerate(jax.random.split(key, K)):
+        env = BraxEnv(fixed, _FixedParams(oparams, jnp.int32(k)))
+        env = env if idx is None else _Inputs(env)
+        log: list = []
+        _, (_, w), _ = brax_ars.train(
+            env, episode_length=config.es.episode_length, seed=int(jax.random.randint(kk, (), 0, 2**31 - 1)),
+            progress_fn=lambda n, m: log.append((int(n), float(m["eval/episode_reward"]))), **kw)
+        w = jnp.asarray(w, jnp.float32)
+        if not bool(jnp.all(jnp.isfinite(w))):
+            raise FloatingPointError(f"option set {config.name!r} (brax ARS, option {k}): non-finite policy")
+        heads.append({"params": {"out": {"kernel": w, "bias": jnp.zeros((A,), jnp.float32)}}})
+        curves.append([r for _, r in log])
+        frames += (log[-1][0] if log else 0) + len(log) * int(kw.get("num_eval_envs", 128)) * config.es.episode_length
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *heads)
+    return ({"params": {"options": stacked["params"]}}, {"eval_return": np.asarray(curves, np.float32)}, frames)
 
 
 def _train_es_heads(progs: dict, key: jax.Array, oparams: OptionEnvParams, K: int,

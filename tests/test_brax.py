@@ -177,3 +177,38 @@ def test_brax_ppo_trains_on_an_env_of_our_api():
                         progress_fn=lambda n, m: log.append(float(m["eval/episode_reward"])))
     # 50 steps: random play earns ~17, the optimum 50.
     assert log[0] < 30 and log[-1] > 45, log
+
+
+# ------------------------------------------------ brax ARS as an option learner
+def test_brax_ars_learner_needs_linear_policy_classes():
+    from hypejax import evaluation as ev
+    from hypejax.es_policy import ESConfig
+
+    with pytest.raises(ValueError, match="brax-ars.*hidden=0"):
+        ev.EvaluationConfig(learner="brax-ars")  # es.hidden defaults to an MLP
+    with pytest.raises(ValueError, match="brax-ars.*hidden=0"):
+        ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0), es_ladder=(ev.PolicyClass(None, 4, 10),))
+    with pytest.raises(TypeError, match="brax_ars"):
+        ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0), brax_ars={"step_size": 0.1})
+    ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0))
+
+
+@pytest.mark.slow  # brax compiles its ARS once per option (about a minute each on 2 cores)
+def test_brax_ars_learns_gripper_options_that_pass_the_causal_test():
+    import envs
+    from hypejax import evaluation as ev
+    from hypejax import hierarchy as H
+    from hypejax import perception as pe
+    from hypejax.es_policy import ESConfig
+    from hypejax.proposal import make_hypotheses
+
+    env, params = envs.make("Pusher")
+    cfg = ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0, episode_length=50), eval_envs=4,
+                              eval_steps=100)
+    hyps = make_hypotheses([[-3, 0], [3, 0], [0, -3], [0, 3]], 0.9)
+    r = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                            pe.state_slice(0), hyps, cfg)
+    # Seed 0 (2026-12-16): 0.5 intrinsic reward per step on 3 of 4 options vs 0.10-0.18 random.
+    assert int(np.asarray(r.causal.passed).sum()) >= 2, r.causal
+    assert r.option_set is not None and r.train_frames >= 4 * 20_000
+    assert r.metrics["eval_return"].shape == (4, 2)
