@@ -455,66 +455,58 @@ def run_ppo(env: str, key: jax.Array, config: BaselineConfig, pixels: bool, seed
                    test_games=config.test_games)
 
 
-def run_brax_ppo(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
-    """brax's PPO on the true state, through :class:`envs.brax_env.BraxEnv`."""
+def _run_brax(method: str, env: str, key: jax.Array, config: BaselineConfig, seed: int, agent: str,
+              features: bool, deterministic: bool, **train_kw: Any) -> dict:
+    """A brax trainer (``brax.training.agents.<agent>.train``) on the true
+    state through :class:`envs.brax_env.BraxEnv`, then our test games. The
+    curve is brax's evaluation return (its first point: before training, at
+    0 frames); frames: the steps brax reports at its last evaluation."""
+    import importlib
+
     from hypejax import brax_compat
 
     brax_compat.patch()
-    from brax.training.agents.ppo import train as brax_ppo
+    train = importlib.import_module(f"brax.training.agents.{agent}.train").train
 
     from envs.brax_env import BraxEnv
 
     t0 = time.perf_counter()
-    e, p = state_env(env, config.test_steps)
-    kw = dict(config.brax_ppo)
+    e, p = state_env(env, config.test_steps, features=features)
     curve: list = []
     k_train, k_test = jax.random.split(key)
-    make_policy, params, _ = brax_ppo.train(
-        BraxEnv(e, p), num_timesteps=int(config.budget), episode_length=int(config.test_steps),
-        seed=int(jax.random.randint(k_train, (), 0, 2**31 - 1)),
-        network_factory=functools.partial(brax_compat.make_discrete_ppo_networks,
-                                          policy_hidden_layer_sizes=(64, 64), value_hidden_layer_sizes=(64, 64)),
-        progress_fn=lambda n, m: curve.append((int(n), float(m["eval/episode_reward"]))), **kw)
+    make_policy, params, _ = train(
+        BraxEnv(e, p), num_timesteps=int(config.budget), seed=int(jax.random.randint(k_train, (), 0, 2**31 - 1)),
+        progress_fn=lambda n, m: curve.append((int(n), float(m["eval/episode_reward"]))), **train_kw)
     frames = curve[-1][0] if curve else int(config.budget)
-    policy = make_policy(params, deterministic=False)
+    policy = make_policy(params, deterministic=deterministic)
 
     def act(key, obs):
         return jnp.asarray(policy(obs, key)[0], jnp.int32)
 
     scores, _ = evaluate_policy(e, p, act, k_test, config.test_games, config.test_steps)
     scores = np.asarray(scores)
-    # brax evaluates before it trains: that point is random play at 0 frames.
-    return _result("brax-ppo-state", env, seed, int(frames), float(scores.mean()), curve,
+    return _result(method, env, seed, int(frames), float(scores.mean()), curve,
                    time.perf_counter() - t0, score_std=float(scores.std()), test_games=config.test_games)
+
+
+def run_brax_ppo(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
+    """brax's PPO on the scaled true state (sampled actions in the test, as ours)."""
+    from hypejax import brax_compat
+
+    return _run_brax("brax-ppo-state", env, key, config, seed, "ppo", features=False, deterministic=False,
+                     episode_length=int(config.test_steps),
+                     network_factory=functools.partial(brax_compat.make_discrete_ppo_networks,
+                                                       policy_hidden_layer_sizes=(64, 64),
+                                                       value_hidden_layer_sizes=(64, 64)),
+                     **dict(config.brax_ppo))
 
 
 def run_brax_es(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
-    """brax's ES on the Base's features (Breakout) or the scaled state (pusher)."""
+    """brax's ES on the Base's features (Breakout) or the scaled state (pusher), tested greedy."""
     from hypejax import brax_compat
 
-    brax_compat.patch()
-    from brax.training.agents.es import train as brax_es
-
-    from envs.brax_env import BraxEnv
-
-    t0 = time.perf_counter()
-    e, p = state_env(env, config.test_steps, features=env == "breakout")
-    curve: list = []
-    k_train, k_test = jax.random.split(key)
-    make_policy, params, _ = brax_es.train(
-        BraxEnv(e, p), num_timesteps=int(config.budget), seed=int(jax.random.randint(k_train, (), 0, 2**31 - 1)),
-        network_factory=brax_compat.make_discrete_es_networks,
-        progress_fn=lambda n, m: curve.append((int(n), float(m["eval/episode_reward"]))), **dict(config.brax_es))
-    frames = curve[-1][0] if curve else int(config.budget)
-    policy = make_policy(params, deterministic=True)
-
-    def act(key, obs):
-        return jnp.asarray(policy(obs, key)[0], jnp.int32)
-
-    scores, _ = evaluate_policy(e, p, act, k_test, config.test_games, config.test_steps)
-    scores = np.asarray(scores)
-    return _result("brax-es", env, seed, int(frames), float(scores.mean()), curve,
-                   time.perf_counter() - t0, score_std=float(scores.std()), test_games=config.test_games)
+    return _run_brax("brax-es", env, key, config, seed, "es", features=env == "breakout", deterministic=True,
+                     network_factory=brax_compat.make_discrete_es_networks, **dict(config.brax_es))
 
 
 # Upper bound on CMA-ES generations (their metrics are preallocated).

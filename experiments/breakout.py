@@ -162,14 +162,6 @@ def _check_run_dir(ap: argparse.ArgumentParser, args: argparse.Namespace, out: P
         ap.error(f"{out} already holds files; pass --resume to continue its run or --overwrite to replace it")
 
 
-def best_option(result: loop.HyPEResult) -> int:
-    """The top option the loop scored highest (0 without a score)."""
-    for rec in reversed(result.log):
-        if rec.get("event") == "added":
-            return int(np.argmax(rec["extrinsic_per_option"]))
-    return 0
-
-
 # ------------------------------------------------ ground-truth grading
 def grade_extractors(env_name: str, env_overrides: tuple, result: loop.HyPEResult, key, num_frames: int) -> list[dict]:
     """EVALUATION ONLY: each learned object against the nearest ground-truth
@@ -412,7 +404,7 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
     k_test, k_gif, k_pic, k_grade = jax.random.split(jax.random.fold_in(key, 10_000), 4)
     # Final test: the best top option held for whole episodes.
     h = result.hierarchy
-    opt = best_option(result)
+    opt = loop.best_option(result.log)
     if not args.quiet:
         what = f"top option {opt} of level {h.depth}" if h.depth else "random play"
         print(f"[{env_key}] final test: {test_games} episodes of {what} (<= {test_steps} steps each), then the "

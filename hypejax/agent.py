@@ -81,7 +81,7 @@ def load_policy(run_dir: str | Path, option: int | None = None, greedy: bool | N
     ``option`` (default: the experiment's test option from ``results.json``,
     else the option the loop scored highest in ``metrics.jsonl``, else 0) and
     ``greedy`` (default: the experiment's test setting, else False)."""
-    from hypejax import loop  # the loop imports most of hypejax: only when loading
+    from hypejax import loop, runs  # the loop imports most of hypejax: only when loading
 
     run_dir = Path(run_dir)
     run = loop.load_hierarchy(run_dir)
@@ -92,25 +92,10 @@ def load_policy(run_dir: str | Path, option: int | None = None, greedy: bool | N
         except (ValueError, TypeError, AttributeError):
             test = {}
     if option is None:
-        option = test.get("option", _best_logged_option(run_dir))
+        option = test["option"] if "option" in test else loop.best_option(runs.read_log(run_dir))
     if greedy is None:
         greedy = bool(test.get("greedy", False))
     num_top = run.hierarchy.num_top
     if not (isinstance(option, int) and 0 <= option < num_top):
         raise ValueError(f"option must be an int in [0, {num_top}) for this hierarchy, got {option!r}")
     return Policy(run.hierarchy, int(option), bool(greedy), run.env, tuple(run.env_overrides))
-
-
-def _best_logged_option(run_dir: Path) -> int:
-    best = 0
-    log = run_dir / "metrics.jsonl"
-    if log.is_file():
-        for line in log.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                continue
-            if rec.get("event") == "added":
-                vals = rec.get("extrinsic_per_option") or [0]
-                best = int(max(range(len(vals)), key=lambda i: vals[i]))
-    return best

@@ -105,6 +105,21 @@ def CategoricalDistribution(num_actions: int) -> Any:
     return _Categorical()
 
 
+def _logits_network(observation_size: Any, num_actions: int, preprocess_observations_fn: Any,
+                    hidden_layer_sizes: Sequence[int], activation: Any) -> Any:
+    """brax's policy MLP to ``num_actions`` logits and the categorical over them."""
+    import flax.linen as nn
+    from brax.training import networks, types
+
+    dist = CategoricalDistribution(num_actions)
+    policy = networks.make_policy_network(
+        dist.param_size, observation_size,
+        preprocess_observations_fn=preprocess_observations_fn or types.identity_observation_preprocessor,
+        hidden_layer_sizes=tuple(hidden_layer_sizes), activation=activation or nn.tanh,
+        distribution_type="tanh_normal")  # "tanh_normal": a plain MLP head
+    return policy, dist
+
+
 def make_discrete_ppo_networks(observation_size: Any, action_size: int, preprocess_observations_fn: Any = None,
                                policy_hidden_layer_sizes: Sequence[int] = (64, 64),
                                value_hidden_layer_sizes: Sequence[int] = (64, 64), activation: Any = None,
@@ -116,16 +131,12 @@ def make_discrete_ppo_networks(observation_size: Any, action_size: int, preproce
     from brax.training import networks, types
     from brax.training.agents.ppo import networks as ppo_networks
 
-    pre = preprocess_observations_fn or types.identity_observation_preprocessor
-    act = activation or nn.tanh
-    dist = CategoricalDistribution(action_size)
-    policy = networks.make_policy_network(dist.param_size, observation_size, preprocess_observations_fn=pre,
-                                          hidden_layer_sizes=policy_hidden_layer_sizes, activation=act,
-                                          distribution_type="tanh_normal")  # "tanh_normal": a plain MLP head
-    value = networks.make_value_network(observation_size, preprocess_observations_fn=pre,
-                                        hidden_layer_sizes=value_hidden_layer_sizes, activation=act)
+    policy, dist = _logits_network(observation_size, action_size, preprocess_observations_fn,
+                                   policy_hidden_layer_sizes, activation)
+    value = networks.make_value_network(
+        observation_size, preprocess_observations_fn=preprocess_observations_fn or types.identity_observation_preprocessor,
+        hidden_layer_sizes=value_hidden_layer_sizes, activation=activation or nn.tanh)
     return ppo_networks.PPONetworks(policy_network=policy, value_network=value, parametric_action_distribution=dist)
-
 
 
 def make_discrete_es_networks(observation_size: Any, action_size: int, preprocess_observations_fn: Any = None,
@@ -133,14 +144,8 @@ def make_discrete_es_networks(observation_size: Any, action_size: int, preproces
     """brax ``ESNetworks`` for discrete actions: an MLP (default: linear) to
     ``action_size`` logits of a :func:`CategoricalDistribution`. Takes the
     arguments brax's ``es.train`` passes a ``network_factory``."""
-    import flax.linen as nn
-    from brax.training import networks, types
     from brax.training.agents.es import networks as es_networks
 
-    dist = CategoricalDistribution(action_size)
-    policy = networks.make_policy_network(
-        dist.param_size, observation_size,
-        preprocess_observations_fn=preprocess_observations_fn or types.identity_observation_preprocessor,
-        hidden_layer_sizes=tuple(hidden_layer_sizes), activation=activation or nn.tanh,
-        distribution_type="tanh_normal")
+    policy, dist = _logits_network(observation_size, action_size, preprocess_observations_fn,
+                                   hidden_layer_sizes, activation)
     return es_networks.ESNetworks(policy_network=policy, parametric_action_distribution=dist)

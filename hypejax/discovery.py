@@ -496,7 +496,8 @@ def check_frame_values(frames: Any, input_scale: float | None = None) -> None:
         if bad.any():
             t = int(np.argwhere(bad.reshape(len(f), -1).any(axis=1))[0, 0])
             raise ValueError(f"frames hold {int(bad.sum())} non-finite values (NaN or inf), the first in frame {t}")
-    if input_scale is not None:
+    # uint8 pixels are always in range: no pass over the frames for them.
+    if input_scale is not None or f.dtype == np.uint8:
         return
     lo, hi = float(f.min()), float(f.max())
     if np.issubdtype(f.dtype, np.integer) and (lo < 0 or hi > 255):

@@ -54,7 +54,7 @@ from hypejax import progress, rollouts, runs
 from hypejax.stages import (Context, Events, LoopState, Stage, discover, evaluate, finish, propose,
                             propose_reward, random_data, record_data)
 
-__all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "LoadedRun", "PERCEPTIONS",
+__all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "LoadedRun", "best_option", "PERCEPTIONS",
            "STOP_RULES", "LOG_NAME"]
 
 PERCEPTIONS = ("pixels", "state")
@@ -328,7 +328,7 @@ def run(
         rd.clear()
         state = LoopState(hierarchy=hi.hierarchy(env.num_actions))
         rd.emit(0, [("start", {"config_hash": meta["config_hash"], "env": meta["env"], "perception": config.perception})])
-    ran, now = 0, [state]
+    now = [state]
     # Long stages report per generation / update; a line every few seconds.
     sink = progress.Throttle(lambda text: rd.say(now[0].stage, text, now[0].frames), every_s=progress_every_s)
     with progress.to(sink):
@@ -390,6 +390,15 @@ def _checked_state(tree: Any, path: Path) -> LoopState:
         raise checkpoint.CheckpointError(f"checkpoint {path} holds no loop state; delete it to resume from the "
                                          "stage before, or start the run again")
     return tree["state"]
+
+
+def best_option(log: list[dict]) -> int:
+    """The top option the loop scored highest when it added its last level
+    (the ``"added"`` decision of ``log``, as in ``metrics.jsonl``); 0 without one."""
+    for rec in reversed(log):
+        if rec.get("event") == "added":
+            return int(np.argmax(rec["extrinsic_per_option"]))
+    return 0
 
 
 class LoadedRun(NamedTuple):

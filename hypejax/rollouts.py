@@ -161,8 +161,7 @@ def scan(env: Environment, env_params: Any, key: jax.Array, num_frames: int, pol
     pytree (e.g. the hierarchy). Each step's key splits into five: four for ``act``, one for
     ``env.step``. ``truth`` / ``render`` also record ``env.true_positions`` /
     ``env.render`` of the state before each step. Returns a numpy :class:`Dataset`."""
-    if not isinstance(num_frames, (int, np.integer)) or isinstance(num_frames, bool) or num_frames < 1:
-        raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
+    _check_counts(num_frames=num_frames)
     out = _scan_jit(env, env_params, key, int(num_frames), policy, policy_params, bool(truth), bool(render))
     return jax.tree.map(np.asarray, out)
 

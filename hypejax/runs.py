@@ -27,7 +27,7 @@ import numpy as np
 
 from hypejax import checkpoint
 
-__all__ = ["RunDir", "LOG_NAME", "to_json", "write_tensorboard"]
+__all__ = ["RunDir", "LOG_NAME", "to_json", "read_log", "write_tensorboard"]
 
 LOG_NAME = "metrics.jsonl"
 RUN_KEYS = ("config_hash", "env", "key")
@@ -146,6 +146,23 @@ class RunDir:
         return tree, last.name, meta
 
 
+def read_log(run_dir: str | Path) -> list[dict]:
+    """The decisions in ``run_dir/metrics.jsonl`` (lines that are not JSON
+    objects, e.g. one torn by a kill, are skipped; no file: none)."""
+    log = Path(run_dir) / LOG_NAME
+    if not log.is_file():
+        return []
+    out = []
+    for line in log.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(rec, dict):
+            out.append(rec)
+    return out
+
+
 def write_tensorboard(run_dir: str | Path, logdir: str | Path | None = None) -> Path:
     """TensorBoard event files of a run (needs the ``tensorboard`` extra,
     ``pip install hypejax[tensorboard]``): every inner curve of
@@ -175,11 +192,7 @@ def write_tensorboard(run_dir: str | Path, logdir: str | Path | None = None) -> 
                         for step, v in enumerate(r):
                             if np.isfinite(v):
                                 w.add_scalar(f"{f.stem}/{key}{suffix}", float(v), step)
-        for line in (run_dir / LOG_NAME).read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                continue
+        for rec in read_log(run_dir):
             for k, v in rec.items():
                 if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "stage" and np.isfinite(v):
                     w.add_scalar(f"loop/{rec.get('event')}/{k}", float(v), int(rec.get("stage", 0)))
