@@ -9,7 +9,9 @@ second of training after compilation:
   timed calls of ``--updates`` updates;
 * brax: ``ppo.train`` with ``num_evals = --repeats + 1``; brax times every training
   epoch itself (``training/sps``, evaluation excluded); the first epoch includes
-  compilation, so the best of the others is taken. An epoch is ``--updates`` updates.
+  compilation, so the best of the others is taken. An epoch is ``--updates`` updates;
+* two floors both share: the env alone (random actions) and the rollout with the
+  actor's forward pass, no learning: what is left for a PPO to be faster in.
 
 Needs the ``brax`` extra.
 """
@@ -50,6 +52,47 @@ def bench_hypejax(updates: int, repeats: int) -> dict:
             "sps": steps / min(runs)}
 
 
+def bench_floor(updates: int, repeats: int) -> list[dict]:
+    """What both trainers share: the env stepped alone (random actions), and
+    the rollout with the actor's forward pass (no learning), same sizes.
+    Their cost per step bounds any PPO's speed on this env."""
+    import jax.numpy as jnp
+
+    env, params = state_env("breakout", 5000)
+    net = MLPPolicy(env.num_actions)
+    p = net.init(jax.random.PRNGKey(0), jnp.zeros((env.obs_dim(params),), jnp.float32))
+
+    def rollout(key, with_net: bool):
+        obs, st = jax.vmap(env.reset, (0, None))(jax.random.split(key, NUM_ENVS), params)
+
+        def body(c, k):
+            obs, st = c
+            ka, ks = jax.random.split(k)
+            if with_net:
+                a = jax.random.categorical(ka, jax.vmap(lambda o: net.apply(p, o)[0])(obs))
+            else:
+                a = jax.random.randint(ka, (NUM_ENVS,), 0, env.num_actions)
+            obs, st, r, *_ = jax.vmap(env.step, (0, 0, 0, None))(jax.random.split(ks, NUM_ENVS), st, a, params)
+            return (obs, st), r
+
+        return jax.lax.scan(body, (obs, st), jax.random.split(key, NUM_STEPS * updates))[1].sum()
+
+    rows = []
+    for with_net, name in ((False, "floor: env alone"), (True, "floor: env + actor forward")):
+        f = jax.jit(functools.partial(rollout, with_net=with_net))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(jax.random.PRNGKey(0)))
+        first = time.perf_counter() - t0
+        runs = []
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(jax.random.PRNGKey(r + 1)))
+            runs.append(time.perf_counter() - t0)
+        steps = NUM_ENVS * NUM_STEPS * updates
+        rows.append({"impl": name, "steps": steps, "first_s": first, "best_s": min(runs), "sps": steps / min(runs)})
+    return rows
+
+
 def bench_brax(updates: int, repeats: int) -> dict:
     from hypejax import brax_compat
 
@@ -82,7 +125,8 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--updates", type=cli.count(1), default=16, help="PPO updates per timed run / epoch")
     ap.add_argument("--repeats", type=cli.count(1), default=3, help="timed runs (after compilation)")
     args = ap.parse_args(argv)
-    rows = [bench_brax(args.updates, args.repeats), bench_hypejax(args.updates, args.repeats)]
+    rows = [bench_brax(args.updates, args.repeats), bench_hypejax(args.updates, args.repeats),
+            *bench_floor(args.updates, args.repeats)]
     peer = rows[0]["sps"]
     lines = [f"# PPO on Breakout-state, {NUM_ENVS} envs x {NUM_STEPS} steps x {args.updates} updates; "
              f"{platform.machine()}, {jax.device_count()} device(s), jax {jax.__version__}, "

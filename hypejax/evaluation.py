@@ -79,9 +79,27 @@ __all__ = [
     "causal_test",
     "learn_option_set",
     "measure_options",
+    "LEARNERS",
+    "BRAX_DEFAULTS",
+    "brax_arguments",
 ]
 
-LEARNERS = ("ppo", "es", "brax-ars")
+LEARNERS = ("ppo", "es", "brax-ars", "brax-es", "brax-ppo")
+# brax's trainer behind each brax learner and its default arguments (each
+# option's search; games of es.episode_length steps; brax's evaluation games
+# count as frames). EvaluationConfig.brax overrides them by name.
+BRAX_AGENTS = {"brax-ars": "ars", "brax-es": "es", "brax-ppo": "ppo"}
+BRAX_DEFAULTS = {
+    "brax-ars": (("num_timesteps", 20_000), ("number_of_directions", 8), ("top_directions", 4),
+                 ("step_size", 0.02), ("exploration_noise_std", 0.1), ("num_evals", 2), ("num_eval_envs", 4)),
+    "brax-es": (("num_timesteps", 20_000), ("population_size", 8), ("learning_rate", 0.1),
+                ("perturbation_std", 0.5), ("num_evals", 2), ("num_eval_envs", 4)),
+    "brax-ppo": (("num_timesteps", 20_000), ("num_envs", 8), ("unroll_length", 25), ("batch_size", 8),
+                 ("num_minibatches", 4), ("num_updates_per_batch", 4), ("learning_rate", 3e-3),
+                 ("entropy_cost", 1e-2), ("discounting", 0.97), ("num_evals", 2), ("num_eval_envs", 4)),
+}
+# Arguments the option learner sets itself.
+_BRAX_RESERVED = ("environment", "episode_length", "seed", "progress_fn", "network_factory", "eval_env")
 NETWORKS = ("mean_embedding", "mlp")
 ES_FITNESS = ("reward", "margin")
 
@@ -147,16 +165,23 @@ class EvaluationConfig:
 
     Attributes:
       learner: ``"ppo"`` (actor-critic, all K options trained together) or
-        ``"es"`` (CMA-ES, one search per option), ``"brax-ars"`` (brax's
-        Augmented Random Search, one search per option, through
-        :class:`envs.brax_env.BraxEnv`; a linear argmax policy, so every
-        policy class tried must have ``hidden=0``; the ``brax`` extra).
+        ``"es"`` (CMA-ES, one search per option), or one of brax's trainers,
+        one run per option on that option's MDP through
+        :class:`envs.brax_env.BraxEnv` (the ``brax`` extra): ``"brax-ars"``
+        (Augmented Random Search: a linear argmax policy, so every policy
+        class tried must have ``hidden=0``), ``"brax-es"`` (brax's evolution
+        strategy) or ``"brax-ppo"`` (brax's PPO), both with a categorical
+        policy of the policy class's shape (``es.hidden`` tanh units or
+        linear) and measured sampling it, as they trained. Their learned
+        policies become the same ``ESOptionMLP`` heads CMA-ES learns.
       ppo, es: the learners' configurations (``es.hidden`` is the MLP width).
       option_env: the option MDP (switching period, E / C factors of Eq. 6).
       eps_causal: Eq. (8) threshold, in intrinsic reward per env step (>= 0:
         a learned option must do at least as well as random ones).
-      brax_ars: ``brax.training.agents.ars.train`` keyword arguments of the
-        ``"brax-ars"`` learner (a tuple of pairs).
+      brax: keyword arguments of a brax learner's trainer
+        (``brax.training.agents.<ars|es|ppo>.train``), a tuple of pairs that
+        override :data:`BRAX_DEFAULTS` (its frame budget is
+        ``num_timesteps``; ``es.max_frames`` is CMA-ES's).
       causal_test: False confirms every option with a finite measurement,
         skipping Eq. (8) (an ablation of the test; also how the loop's tests
         force a level to be added).
@@ -200,10 +225,7 @@ class EvaluationConfig:
     option_env: OptionEnvConfig = OptionEnvConfig()
     eps_causal: float = 0.05
     causal_test: bool = True
-    # brax.training.agents.ars.train arguments for learner "brax-ars" (its
-    # games are es.episode_length steps long; brax's evaluation games count as frames).
-    brax_ars: tuple = (("num_timesteps", 20_000), ("number_of_directions", 8), ("top_directions", 4),
-                       ("step_size", 0.02), ("exploration_noise_std", 0.1), ("num_evals", 2), ("num_eval_envs", 4))
+    brax: tuple = ()
     eval_envs: int = 8
     eval_steps: int = 200
     eval_greedy: bool = False
@@ -239,15 +261,24 @@ class EvaluationConfig:
                 isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in self.mlp_hidden)):
             raise ValueError(f"EvaluationConfig.mlp_hidden must be a tuple of layer widths >= 1, got "
                              f"{self.mlp_hidden!r}")
+        if not (isinstance(self.brax, tuple) and all(isinstance(kv, tuple) and len(kv) == 2
+                                                     and isinstance(kv[0], str) for kv in self.brax)):
+            raise TypeError(f"EvaluationConfig.brax must be a tuple of (name, value) pairs, got {self.brax!r}")
+        if self.brax and self.learner not in BRAX_AGENTS:
+            raise ValueError(f"EvaluationConfig.brax sets a brax learner's arguments, but learner is "
+                             f"{self.learner!r} (one of {tuple(BRAX_AGENTS)} reads it)")
+        reserved = sorted({k for k, _ in self.brax} & set(_BRAX_RESERVED))
+        if reserved:
+            raise ValueError(f"EvaluationConfig.brax: {reserved} are set by the option learner (episode_length: "
+                             "es.episode_length; seed: from the key)")
+        if dict(self.brax).get("normalize_observations", False):
+            raise ValueError("EvaluationConfig.brax: normalize_observations=True is not supported (the learned "
+                             "policy becomes an ESOptionMLP head, which sees the raw features)")
         if self.learner == "brax-ars":
             hidden = [self.es.hidden] + [r.hidden for r in self.es_ladder]
             if any(h != 0 for h in hidden):
                 raise ValueError("learner 'brax-ars' learns a linear policy: es.hidden and every es_ladder "
                                  f"class must have hidden=0, got {hidden}")
-            if not (isinstance(self.brax_ars, tuple) and all(isinstance(kv, tuple) and len(kv) == 2
-                                                             and isinstance(kv[0], str) for kv in self.brax_ars)):
-                raise TypeError(f"EvaluationConfig.brax_ars must be a tuple of (name, value) pairs, "
-                                f"got {self.brax_ars!r}")
         if self.es_fitness not in ES_FITNESS:
             raise ValueError(f"es_fitness must be one of {ES_FITNESS}, got {self.es_fitness!r}")
         if not isinstance(self.es_ladder, tuple) or not all(isinstance(r, PolicyClass) for r in self.es_ladder):
@@ -678,8 +709,8 @@ def learn_option_set(
             )
             progs = _programs(env, rcfg, _OEnvKey(oenv))
             k_i = k_train if i == 0 else jax.random.fold_in(k_train, i)
-            if config.learner == "brax-ars":
-                p_i, m_i, f_i = _train_brax_ars_heads(oenv, k_i, oparams, hypotheses.num, inputs, config)
+            if config.learner in BRAX_AGENTS:
+                p_i, m_i, f_i = _train_brax_heads(oenv, k_i, oparams, hypotheses.num, inputs, rung.hidden, config)
             else:
                 p_i, m_i, f_i = _train_es_heads(progs, k_i, oparams, hypotheses.num, config)
             r_l, h_l, x_l, n_l = progs["measure"](k_eval, oparams, p_i, jnp.bool_(False))
@@ -724,22 +755,49 @@ def learn_option_set(
     )
 
 
-def _train_brax_ars_heads(oenv: OptionEnv, key: jax.Array, oparams: OptionEnvParams, K: int,
-                          inputs: tuple | None, config: EvaluationConfig) -> tuple[Any, dict, int]:
-    """K independent brax ARS searches (one per option, on that option's MDP
-    through :class:`envs.brax_env.BraxEnv`), their linear policies as the
-    ``ESOptionMLP(hidden=0, inputs)`` heads of an ``OptionSetPolicy`` (the
-    same argmax of ``W x``); returns the stacked params, per-option metrics
-    (brax's evaluation return at each evaluation) and the frames: every
-    experienced training step plus brax's evaluation games."""
+def brax_arguments(config: EvaluationConfig) -> dict:
+    """The keyword arguments a brax learner's trainer gets (defaults of
+    :data:`BRAX_DEFAULTS` overridden by ``config.brax``)."""
+    return {**dict(BRAX_DEFAULTS[config.learner]), **dict(config.brax)}
+
+
+def _brax_head(agent: str, policy_params: Any, hidden: int, num_actions: int) -> dict:
+    """A brax trainer's policy parameters as ``ESOptionMLP(num_actions,
+    hidden)`` parameters with the same logits: ARS's linear ``W`` (no bias),
+    or the ``hidden_0`` (, ``hidden_1``) layers of brax's policy MLP as
+    ``hidden`` (tanh) and ``out``."""
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    if agent == "ars":
+        return {"params": {"out": {"kernel": f32(policy_params), "bias": jnp.zeros((num_actions,), jnp.float32)}}}
+    layers = policy_params["params"]
+    names = ("hidden", "out") if hidden else ("out",)
+    if len(layers) != len(names):
+        raise ValueError(f"brax policy has layers {sorted(layers)}; an ESOptionMLP(hidden={hidden}) needs {len(names)}")
+    return {"params": {name: jax.tree.map(f32, layers[f"hidden_{i}"]) for i, name in enumerate(names)}}
+
+
+def _train_brax_heads(oenv: OptionEnv, key: jax.Array, oparams: OptionEnvParams, K: int,
+                      inputs: tuple | None, hidden: int, config: EvaluationConfig) -> tuple[Any, dict, int]:
+    """K independent runs of a brax trainer (one per option, on that
+    option's MDP through :class:`envs.brax_env.BraxEnv`), their policies as
+    the ``ESOptionMLP(hidden, inputs)`` heads of an ``OptionSetPolicy``:
+    ARS's linear map ``W x`` (argmax) or ES / PPO's categorical MLP (brax's
+    ``hidden_0`` / ``hidden_1`` layers are the head's ``hidden`` / ``out``,
+    tanh between them, as in :class:`~hypejax.networks.ESOptionMLP`).
+    Returns the stacked params, per-option metrics (``eval_return``
+    float32[K, evals]: brax's evaluation return at each evaluation) and the
+    frames: every step brax counts plus its evaluation games."""
     from hypejax import brax_compat
 
     brax_compat.patch()
+    import importlib
+
     from brax.envs.base import Wrapper
-    from brax.training.agents.ars import train as brax_ars
 
     from envs.brax_env import BraxEnv
 
+    agent = BRAX_AGENTS[config.learner]
+    train = importlib.import_module(f"brax.training.agents.{agent}.train").train
     idx = None if inputs is None else jnp.asarray(feature_indices(inputs))
 
     class _Inputs(Wrapper):
@@ -756,21 +814,30 @@ def _train_brax_ars_heads(oenv: OptionEnv, key: jax.Array, oparams: OptionEnvPar
         def observation_size(self):
             return int(idx.shape[0])
 
+    layers = (hidden,) if hidden else ()
+    if agent == "es":
+        extra = {"network_factory": functools.partial(brax_compat.make_discrete_es_networks,
+                                                      hidden_layer_sizes=layers)}
+    elif agent == "ppo":
+        extra = {"network_factory": functools.partial(brax_compat.make_discrete_ppo_networks,
+                                                      policy_hidden_layer_sizes=layers)}
+    else:
+        extra = {}
     fixed = _FixedOption(oenv, features_only=True, margin=config.es_fitness == "margin")
-    kw = dict(config.brax_ars)
+    kw = brax_arguments(config)
     A = oenv.num_actions
     heads, curves, frames = [], [], 0
     for k, kk in enumerate(jax.random.split(key, K)):
         env = BraxEnv(fixed, _FixedParams(oparams, jnp.int32(k)))
         env = env if idx is None else _Inputs(env)
         log: list = []
-        _, (_, w), _ = brax_ars.train(
+        _, trained, _ = train(
             env, episode_length=config.es.episode_length, seed=int(jax.random.randint(kk, (), 0, 2**31 - 1)),
-            progress_fn=lambda n, m: log.append((int(n), float(m["eval/episode_reward"]))), **kw)
-        w = jnp.asarray(w, jnp.float32)
-        if not bool(jnp.all(jnp.isfinite(w))):
-            raise FloatingPointError(f"option set {config.name!r} (brax ARS, option {k}): non-finite policy")
-        heads.append({"params": {"out": {"kernel": w, "bias": jnp.zeros((A,), jnp.float32)}}})
+            progress_fn=lambda n, m: log.append((int(n), float(m["eval/episode_reward"]))), **extra, **kw)
+        head = _brax_head(agent, trained[1], hidden, A)["params"]
+        if not all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(head)):
+            raise FloatingPointError(f"option set {config.name!r} ({config.learner}, option {k}): non-finite policy")
+        heads.append({"params": head})
         curves.append([r for _, r in log])
         frames += (log[-1][0] if log else 0) + len(log) * int(kw.get("num_eval_envs", 128)) * config.es.episode_length
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *heads)

@@ -188,9 +188,61 @@ def test_brax_ars_learner_needs_linear_policy_classes():
         ev.EvaluationConfig(learner="brax-ars")  # es.hidden defaults to an MLP
     with pytest.raises(ValueError, match="brax-ars.*hidden=0"):
         ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0), es_ladder=(ev.PolicyClass(None, 4, 10),))
-    with pytest.raises(TypeError, match="brax_ars"):
-        ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0), brax_ars={"step_size": 0.1})
+    with pytest.raises(TypeError, match="brax"):
+        ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0), brax={"step_size": 0.1})
     ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0))
+    ev.EvaluationConfig(learner="brax-es")  # ES and PPO learn MLP heads too
+
+
+def test_brax_learner_arguments_are_checked_and_override_the_defaults():
+    from hypejax import evaluation as ev
+
+    with pytest.raises(ValueError, match="learner is 'es'"):
+        ev.EvaluationConfig(learner="es", brax=(("population_size", 4),))
+    with pytest.raises(ValueError, match="episode_length"):
+        ev.EvaluationConfig(learner="brax-es", brax=(("episode_length", 10),))
+    with pytest.raises(ValueError, match="normalize_observations"):
+        ev.EvaluationConfig(learner="brax-ppo", brax=(("normalize_observations", True),))
+    kw = ev.brax_arguments(ev.EvaluationConfig(learner="brax-ppo", brax=(("num_timesteps", 123),)))
+    assert kw["num_timesteps"] == 123 and kw["num_envs"] == dict(ev.BRAX_DEFAULTS["brax-ppo"])["num_envs"]
+
+
+@pytest.mark.parametrize("hidden", [0, 6])
+def test_brax_es_and_ppo_policies_become_option_heads_with_the_same_logits(hidden):
+    from hypejax import brax_compat
+    from hypejax import evaluation as ev
+    from hypejax.networks import ESOptionMLP
+
+    layers = (hidden,) if hidden else ()
+    obs = jax.random.normal(jax.random.key(1), (9, 7))
+    for net in (brax_compat.make_discrete_es_networks(7, 5, hidden_layer_sizes=layers).policy_network,
+                brax_compat.make_discrete_ppo_networks(7, 5, policy_hidden_layer_sizes=layers).policy_network):
+        p = net.init(jax.random.key(0))
+        want = net.apply(None, p, obs)
+        head = ev._brax_head("es", p, hidden, 5)
+        got, _ = ESOptionMLP(num_actions=5, hidden=hidden).apply(head, obs)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="layers"):
+        ev._brax_head("ppo", p, 0 if hidden else 3, 5)
+
+
+@pytest.mark.slow  # brax compiles once per option (2-3 minutes for 4 options on 2 cores)
+@pytest.mark.parametrize("learner,hidden", [("brax-es", 0), ("brax-ppo", 16)])
+def test_brax_es_and_ppo_learn_gripper_options_that_pass_the_causal_test(learner, hidden):
+    import envs
+    from hypejax import evaluation as ev
+    from hypejax import hierarchy as H
+    from hypejax import perception as pe
+    from hypejax.es_policy import ESConfig
+    from hypejax.proposal import make_hypotheses
+
+    env, params = envs.make("Pusher")
+    cfg = ev.EvaluationConfig(learner=learner, es=ESConfig(hidden=hidden, episode_length=50))
+    hyps = make_hypotheses([[-3, 0], [3, 0], [0, -3], [0, 3]], 0.9)
+    r = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                            pe.state_slice(0), hyps, cfg)
+    assert int(np.asarray(r.causal.passed).sum()) >= 3, r.causal
+    assert r.train_frames >= 4 * 20_000 and r.metrics["eval_return"].shape == (4, 2)
 
 
 @pytest.mark.slow  # brax compiles its ARS once per option (about a minute each on 2 cores)
@@ -212,3 +264,23 @@ def test_brax_ars_learns_gripper_options_that_pass_the_causal_test():
     assert int(np.asarray(r.causal.passed).sum()) >= 2, r.causal
     assert r.option_set is not None and r.train_frames >= 4 * 20_000
     assert r.metrics["eval_return"].shape == (4, 2)
+
+
+def test_the_readme_brax_ppo_call_trains_on_breakout():
+    # The README's one call, run as written except for a shorter budget.
+    import pathlib
+    import re
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "ppo.train(BraxEnv(" in b]
+    assert len(blocks) == 1, "README's brax PPO example not found"
+    code = blocks[0].replace("num_timesteps=100_000", "num_timesteps=5_120")
+    assert code != blocks[0]
+    ns: dict = {}
+    exec(code, ns)
+    from envs.brax_env import BraxEnv
+
+    env = BraxEnv("Breakout-state")
+    state = env.reset(jax.random.key(0))
+    action, _ = ns["make_policy"](ns["params"], deterministic=True)(state.obs[None], jax.random.key(1))
+    assert action.shape == (1,) and 0 <= int(action[0]) < env.action_size
