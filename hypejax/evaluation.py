@@ -504,10 +504,15 @@ def measure_options(
     """Mean intrinsic reward per step and hit rate of each option k.
 
     ``num_envs`` copies of the option MDP run ``num_steps`` steps each, the
-    active option redrawn at random every ``switch_every`` steps exactly as in
-    training (holding one option for a whole episode would measure mostly the
-    time spent stuck against a wall once its displacement is done). The
-    reward of each step is credited to the option that was active.
+    active option changed every ``switch_every`` steps as in training
+    (holding one option for a whole episode would measure mostly the time
+    spent stuck against a wall once its displacement is done), but in a
+    stratified order instead of training's random draws: copy i's j-th
+    segment runs option ``(i + j) mod K``, so every option is measured on as
+    many segments as the others (random draws left an option of 4 unmeasured
+    in 8 segments one time in ten, and its estimate as noisy as its share
+    was small). The reward of each step is credited to the option that was
+    active.
     ``policy`` (``apply(params, [one_hot(k), psi]) -> (logits, value)``)
     chooses the actions; ``policy=None`` is the uniform random policy over
     ``oenv.num_actions`` (the source's options), and so is a (traced) bool
@@ -522,12 +527,18 @@ def measure_options(
     n_act = oenv.num_actions
     K = oenv.num_options
 
-    def one(key):
+    def one(key, i):
         k_reset, k_run = jax.random.split(key)
         obs, state = oenv.reset(k_reset, oparams)
 
         def body(carry, key):
-            obs, state = carry
+            obs, state, seg = carry
+            # The env starts a segment (k_steps == 0, also after an auto-reset);
+            # its own draw of k is replaced by the stratified one.
+            seg = seg + (state.k_steps == 0).astype(jnp.int32)
+            k = ((i + seg) % K).astype(jnp.int32)
+            state = state.replace(k=k)
+            obs = obs.at[:K].set(jax.nn.one_hot(k, K, dtype=obs.dtype))
             k_act, k_env = jax.random.split(key)
             k_act, k_rnd = jax.random.split(k_act)
             a = jax.random.randint(k_rnd, (), 0, n_act, dtype=jnp.int32)
@@ -540,12 +551,12 @@ def measure_options(
             onehot = jax.nn.one_hot(info["option"], K, dtype=jnp.float32)
             hit = info["hits"][info["option"]].astype(jnp.float32)
             ext = onehot * info["extrinsic_reward"]
-            return (obs, state), (onehot * r, onehot * hit, onehot, ext)
+            return (obs, state, seg), (onehot * r, onehot * hit, onehot, ext)
 
-        _, out = jax.lax.scan(body, (obs, state), jax.random.split(k_run, num_steps))
+        _, out = jax.lax.scan(body, (obs, state, jnp.int32(-1)), jax.random.split(k_run, num_steps))
         return jax.tree.map(lambda x: x.sum(axis=0), out)
 
-    r, h, n, ext = jax.vmap(one)(jax.random.split(key, num_envs))
+    r, h, n, ext = jax.vmap(one)(jax.random.split(key, num_envs), jnp.arange(num_envs, dtype=jnp.int32))
     steps = n.sum(axis=0)
     n = jnp.maximum(steps, 1.0)
     if return_extrinsic:

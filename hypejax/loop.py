@@ -112,7 +112,14 @@ class HyPEConfig:
     reward_threshold: float = 20.0
     """Stop when an option's extrinsic score reaches this."""
     score_envs: int = 8
-    """``stop_rule="score"``: episodes per top option."""
+    """``stop_rule="score"``: episodes per top option (at most)."""
+    score_batch: int = 0
+    """``stop_rule="score"``: score in rounds of this many episodes per option
+    and stop early once no option can reach the threshold: the one-sided
+    Poisson upper bound (:func:`~hypejax.stages.reward_upper_bound`,
+    ``stop_z``) of every option's return per episode is below it (returns
+    that count unit rewards, e.g. successes). 0 (or >= ``score_envs``): all
+    ``score_envs`` at once."""
     score_steps: int = 2000
     """Steps per scoring episode; with ``"evaluation"`` the rate's unit."""
     score_greedy: bool = False
@@ -150,6 +157,8 @@ class HyPEConfig:
         for name in ("random_frames", "record_frames", "score_envs", "score_steps", "frame_budget", "max_iterations"):
             if not (is_int(getattr(self, name)) and getattr(self, name) >= 1):
                 bad(name, "a positive int")
+        if not (is_int(self.score_batch) and self.score_batch >= 0):
+            bad("score_batch", "an int >= 0")
         if not (is_int(self.max_retries) and self.max_retries >= 0):
             bad("max_retries", "an int >= 0")
         if self.max_stages is not None and not (is_int(self.max_stages) and self.max_stages >= 0):

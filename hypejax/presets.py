@@ -140,12 +140,16 @@ PUSHER_BLOCK_OPTIONS = EvaluationConfig(
 )
 # The reward option (Sec. IV.A): over the block options, rewarded when the
 # extrinsic reward changes by the proposed +1 while the block is near the
-# target. gamma 0.995: a success can be ~100 steps of pushes away.
+# target. gamma 0.995: a success can be ~100 steps of pushes away. An MLP,
+# as the block options: which block option to run next is decided by the
+# block-target offset, which the pooled mean embedding mixes with the
+# positions.
 PUSHER_REWARD_OPTIONS = EvaluationConfig(
     learner="ppo",
     ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=200_000, lr=1e-3, ent_coef=0.01, gamma=0.995),
     option_env=OptionEnvConfig(switch_every=300, eps_prox=12.0, rel_scale=10.0, reward_source="extrinsic"),
-    eps_causal=0.001, eval_envs=16, eval_steps=600, embed_dim=256, name="reward",
+    eps_causal=0.001, eval_envs=16, eval_steps=600, name="reward",
+    network="mlp", mlp_hidden=(128, 128),
 )
 
 
@@ -229,6 +233,9 @@ PUSHER_LOOP = HyPEConfig(
     # ("push up") already succeeds in ~60% of episodes.
     reward_threshold=0.9,
     score_envs=32,
+    # Options that cannot succeed (the gripper's, most of the block's) are
+    # told apart from a 0.9 one after 8 episodes, not 32.
+    score_batch=8,
     score_steps=300,
     frame_budget=5_000_000,
     max_iterations=6,
@@ -246,6 +253,7 @@ PUSHER_LOOP_QUICK = {
     "reward_evaluation.ppo.total_timesteps": 8192, "reward_evaluation.ppo.num_envs": 8,
     "reward_evaluation.ppo.num_steps": 32, "reward_evaluation.eval_envs": 4, "reward_evaluation.eval_steps": 300,
     "reward_threshold": 0.5,
+    "score_batch": 2,
     "score_envs": 4,
     "frame_budget": 80_000,
     "max_iterations": 3,

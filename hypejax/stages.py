@@ -40,7 +40,8 @@ from hypejax import proposal as prop
 from hypejax import rollouts
 
 __all__ = ["LoopState", "LearnedObject", "Candidate", "Level", "Context", "Events", "Stage", "random_data",
-           "record_data", "discover", "propose", "propose_reward", "evaluate", "finish", "reward_lower_bound"]
+           "record_data", "discover", "propose", "propose_reward", "evaluate", "finish", "reward_lower_bound",
+           "reward_upper_bound"]
 
 
 @checkpoint.register
@@ -411,22 +412,40 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
         bound = reward_lower_bound(ext, steps, cfg.stop_z) * cfg.score_steps
         score_frames = 0
     else:
-        sc = rollouts.score_options(ctx.env, ctx.env_params, jax.random.fold_in(key, 1), s.hierarchy,
-                                    cfg.score_envs, cfg.score_steps, greedy=cfg.score_greedy)
-        bound, score_frames = sc, s.hierarchy.num_top * cfg.score_envs * cfg.score_steps
+        sc, episodes = _score(ctx, s.hierarchy, jax.random.fold_in(key, 1))
+        bound, score_frames = sc, s.hierarchy.num_top * episodes * cfg.score_steps
         s = s.charge("score", score_frames)
     best, best_bound = float(sc.max()), float(np.max(bound))
     s = dataclasses.replace(s, curve=s.curve + ((s.frames, best),))
     level = s.hierarchy.depth
     out.log("added", object=lvl.name, kind=lvl.kind, level=level, num_options=oset.num_options,
             extrinsic_per_option=_rounded(sc, 4), best=best, threshold=cfg.reward_threshold,
-            score_frames=score_frames, stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4))
+            score_frames=score_frames, **({"score_episodes": episodes} if cfg.stop_rule == "score" else {}), stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4))
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
             f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
     if best_bound >= cfg.reward_threshold:
         what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
         return finish(s, out, f"option of {lvl.name} {what} {best_bound:.3f} >= {cfg.reward_threshold}", True)
     return dataclasses.replace(s, needs_data=True)
+
+
+def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, int]:
+    """Each top option's mean extrinsic return over up to ``score_envs``
+    episodes (float64[num_top]) and the episodes per option that were run:
+    in rounds of ``score_batch``, stopping once every option's upper bound is
+    below the threshold (a decision the remaining episodes could only
+    reverse with probability < ``norm.sf(stop_z)`` per option)."""
+    cfg = ctx.config
+    batch = cfg.score_batch or cfg.score_envs
+    total, n, r = np.zeros(h.num_top), 0, 0
+    while n < cfg.score_envs:
+        m = min(batch, cfg.score_envs - n)
+        ret = rollouts.score_options(ctx.env, ctx.env_params, key if r == 0 else jax.random.fold_in(key, r), h, m,
+                                     cfg.score_steps, greedy=cfg.score_greedy)
+        total, n, r = total + np.asarray(ret, np.float64) * m, n + m, r + 1
+        if n < cfg.score_envs and np.all(reward_upper_bound(total, n, cfg.stop_z) < cfg.reward_threshold):
+            break
+    return total / n, n
 
 
 def _next_source(ctx: Context, s: LoopState, out: Events, why: str) -> tuple[LoopState, Events]:
@@ -462,6 +481,18 @@ def _rounded(x: Any, digits: int) -> Any:
     """``x`` as nested lists of floats rounded to ``digits`` (in float64, so a
     float32 0.352 prints as 0.352, not 0.35199999809265137)."""
     return np.round(np.asarray(x, np.float64), digits).tolist()
+
+
+def reward_upper_bound(total: Any, n: Any, z: float) -> np.ndarray:
+    """One-sided upper confidence bound on a mean return per episode, treating
+    the summed return as a Poisson count (Garwood's exact bound:
+    ``chi2.ppf(1 - a, 2 (c + 1)) / 2 / n`` with ``a = norm.sf(z)`` and ``c``
+    the positive part of ``total``; float64 like ``total``). Zero successes in
+    8 episodes bound the success rate at 0.37 (z = 1.645)."""
+    from scipy import stats
+
+    c = np.maximum(np.asarray(total, np.float64), 0.0)
+    return stats.chi2.ppf(stats.norm.cdf(z), 2.0 * (c + 1.0)) / 2.0 / np.maximum(np.asarray(n, np.float64), 1.0)
 
 
 def reward_lower_bound(total: Any, steps: Any, z: float) -> np.ndarray:

@@ -170,6 +170,21 @@ def test_measure_random_is_uniform_rate(pusher):
     np.testing.assert_allclose(np.asarray(r), np.asarray(hit))
 
 
+def test_measure_gives_every_option_the_same_number_of_steps(pusher):
+    """Options are measured in a stratified order (copy i, segment j: option
+    (i + j) mod K), so none is left unmeasured by chance."""
+    env, params = pusher
+    hyps = make_hypotheses([[-3, 0], [3, 0], [0, -3], [0, 3]], 0.9)
+    op = oe.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.primitive_actions(),
+                           target=pe.state_slice(0), hypotheses=hyps)
+    cfg = oe.OptionEnvConfig(switch_every=50)
+    oenv = oe.OptionEnv(env, op, cfg)
+    for seed in range(3):
+        r, hit, ext, steps = ev.measure_options(jax.random.key(seed), oenv, op, None, None, 4, 100,
+                                                return_extrinsic=True)
+        np.testing.assert_array_equal(np.asarray(steps), [100.0] * 4)
+
+
 def test_nan_learner_raises_naming_option_set(pusher, tiny_result):
     """A poisoned (NaN) initialisation makes the PPO losses NaN."""
     env, params = pusher

@@ -111,3 +111,14 @@ def test_pusher_reward_option_succeeds(pusher):
     assert all(rep["reward"]["passed"]), rep["reward"]
     s = rep["success"]
     assert s["success_rate_option"] >= 0.4 and s["success_rate_option"] >= 3 * s["success_rate_random_block_options"], s
+
+
+def test_pusher_loop_from_the_state_succeeds(tmp_path):
+    # Issue 14: the automatic loop (perfect perception, the full preset) on
+    # one seed reaches the paper's success rate in its own 100-episode test
+    # (every seed: RESULTS.md). About 5 minutes.
+    from experiments import pusher as experiment
+
+    res = experiment.main(["--seed", "0", "--out", str(tmp_path / "run"), "--quiet"])
+    assert res["score"] >= 0.9, {k: res[k] for k in ("score", "frames", "reason")}
+    assert [l["name"] for l in res["levels"]] == ["s0", "s2", "reward"]

@@ -501,3 +501,30 @@ def test_resume_after_kill_9_is_bit_identical(tmp_path):
     assert r.finished and [s["name"] for s in r.stages] == [s["name"] for s in full.stages]
     assert decisions(r.log) == decisions(full.log) and r.ledger == full.ledger
     assert_trees_equal(r.data, full.data)
+
+
+def test_reward_upper_bound_is_garwoods_and_covers():
+    np.testing.assert_allclose(stages.reward_upper_bound(np.zeros(2), [8, 32], 1.645),
+                               np.log(1 / 0.05) / np.array([8, 32]), rtol=1e-3)
+    # Coverage: for Poisson counts the bound falls below the true mean in < 5% of draws.
+    rng = np.random.default_rng(0)
+    for lam in (0.2, 1.0, 4.0):
+        c = rng.poisson(lam * 8, size=20_000)
+        assert np.mean(stages.reward_upper_bound(c, 8, 1.645) < lam) < 0.05
+
+
+def test_sequential_scoring_stops_once_no_option_can_reach_the_threshold():
+    env, params = envs.make("Pusher")
+    h = hierarchy.hierarchy(env.num_actions)  # the primitives: none succeeds in 32 steps
+
+    def score(**kw):
+        cfg = tiny_pusher(score_envs=16, score_steps=32, **kw)
+        return stages._score(stages.Context(env, params, cfg), h, jax.random.key(0))
+
+    sc, n = score(score_batch=4, reward_threshold=0.9)
+    assert n == 4 and sc.shape == (env.num_actions,) and np.all(sc == 0)  # 0/4: bound 0.75 < 0.9
+    assert score(score_batch=4, reward_threshold=0.5)[1] == 8              # 0/4: 0.75; 0/8: 0.37
+    assert score(score_batch=0, reward_threshold=0.9)[1] == 16
+    assert score(score_batch=64, reward_threshold=0.9)[1] == 16  # a batch beyond score_envs: all at once
+    with pytest.raises(ValueError, match="score_batch"):
+        tiny_pusher(score_batch=-1)
