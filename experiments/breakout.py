@@ -459,6 +459,7 @@ def run_seeds(args, env_key: str, method: str, config: loop.HyPEConfig, score_me
         one = argparse.Namespace(**dict(vars(args), seed=seed, seeds=None))
         runs.append(run_experiment(one, env_key, method, config, score_metric, test_games, test_steps, title,
                                    out / f"seed{seed}"))
+        loop.release_compiled()
     agg = write_seed_table(out, runs, title)
     if not args.quiet:
         print(f"[{env_key}] {len(runs)} seeds: test score median {agg['score']['median']:.3f} "

@@ -82,6 +82,7 @@ __all__ = [
     "LEARNERS",
     "BRAX_DEFAULTS",
     "brax_arguments",
+    "clear_programs",
 ]
 
 LEARNERS = ("ppo", "es", "brax-ars", "brax-es", "brax-ppo")
@@ -571,6 +572,12 @@ def _ppo_network(config: EvaluationConfig, num_options: int, num_actions: int) -
     else:
         head = MLPPolicy(num_actions=num_actions, hidden=tuple(config.mlp_hidden))
     return OptionSetPolicy(num_options=num_options, policy=head)
+
+
+def clear_programs() -> None:
+    """Forget the compiled option-learning programs (they are keyed by env
+    objects, so a run on new ones never reuses them)."""
+    _programs.cache_clear()
 
 
 @functools.lru_cache(maxsize=16)

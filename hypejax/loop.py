@@ -54,7 +54,8 @@ from hypejax import progress, rollouts, runs
 from hypejax.stages import (Context, Events, LoopState, Stage, discover, evaluate, finish, propose,
                             propose_reward, random_data, record_data)
 
-__all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "LoadedRun", "best_option", "PERCEPTIONS",
+__all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "LoadedRun", "best_option",
+           "release_compiled", "PERCEPTIONS",
            "STOP_RULES", "LOG_NAME"]
 
 PERCEPTIONS = ("pixels", "state")
@@ -420,6 +421,15 @@ class LoadedRun(NamedTuple):
     env: str
     env_overrides: tuple
     perception: str
+
+
+def release_compiled() -> None:
+    """Drop every compiled program (jax's caches and the option learners'):
+    between independent runs in one process. A process that ran several
+    pusher seeds one after the other kept them all, and its sixth seed failed
+    to compile ("LLVM compilation error: Cannot allocate memory")."""
+    ev.clear_programs()
+    jax.clear_caches()
 
 
 def load_hierarchy(run_dir: str | Path) -> LoadedRun:
