@@ -39,17 +39,21 @@ def bench_hypejax(updates: int, repeats: int) -> dict:
     cfg = PPOConfig(num_envs=NUM_ENVS, num_steps=NUM_STEPS, total_timesteps=updates * NUM_ENVS * NUM_STEPS,
                     update_epochs=EPOCHS, num_minibatches=MINIBATCHES, lr=2.5e-4, ent_coef=0.01)
     train = jax.jit(make_train(cfg, env, params, MLPPolicy(env.num_actions)))
+    return _timed("hypejax.ppo", train, cfg.num_updates * cfg.batch_size, repeats)
+
+
+def _timed(name: str, f, steps: int, repeats: int) -> dict:
+    """A row for jitted ``f(key)``: its first call (compilation included) and
+    the best of ``repeats`` later calls, ``steps`` env steps each."""
     t0 = time.perf_counter()
-    jax.block_until_ready(train(jax.random.PRNGKey(0)))
-    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(f(jax.random.PRNGKey(0)))
+    first = time.perf_counter() - t0
     runs = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(train(jax.random.PRNGKey(r + 1)))
+        jax.block_until_ready(f(jax.random.PRNGKey(r + 1)))
         runs.append(time.perf_counter() - t0)
-    steps = cfg.num_updates * cfg.batch_size
-    return {"impl": "hypejax.ppo", "steps": steps, "first_s": compile_s, "best_s": min(runs),
-            "sps": steps / min(runs)}
+    return {"impl": name, "steps": steps, "first_s": first, "best_s": min(runs), "sps": steps / min(runs)}
 
 
 def bench_floor(updates: int, repeats: int) -> list[dict]:
@@ -77,20 +81,9 @@ def bench_floor(updates: int, repeats: int) -> list[dict]:
 
         return jax.lax.scan(body, (obs, st), jax.random.split(key, NUM_STEPS * updates))[1].sum()
 
-    rows = []
-    for with_net, name in ((False, "floor: env alone"), (True, "floor: env + actor forward")):
-        f = jax.jit(functools.partial(rollout, with_net=with_net))
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(jax.random.PRNGKey(0)))
-        first = time.perf_counter() - t0
-        runs = []
-        for r in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(jax.random.PRNGKey(r + 1)))
-            runs.append(time.perf_counter() - t0)
-        steps = NUM_ENVS * NUM_STEPS * updates
-        rows.append({"impl": name, "steps": steps, "first_s": first, "best_s": min(runs), "sps": steps / min(runs)})
-    return rows
+    steps = NUM_ENVS * NUM_STEPS * updates
+    return [_timed(name, jax.jit(functools.partial(rollout, with_net=with_net)), steps, repeats)
+            for with_net, name in ((False, "floor: env alone"), (True, "floor: env + actor forward"))]
 
 
 def bench_brax(updates: int, repeats: int) -> dict:

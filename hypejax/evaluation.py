@@ -852,10 +852,10 @@ def _train_brax_heads(oenv: OptionEnv, key: jax.Array, oparams: OptionEnvParams,
         _, trained, _ = train(
             env, episode_length=config.es.episode_length, seed=int(jax.random.randint(kk, (), 0, 2**31 - 1)),
             progress_fn=lambda n, m: log.append((int(n), float(m["eval/episode_reward"]))), **extra, **kw)
-        head = _brax_head(agent, trained[1], hidden, A)["params"]
+        head = _brax_head(agent, trained[1], hidden, A)
         if not all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(head)):
             raise FloatingPointError(f"option set {config.name!r} ({config.learner}, option {k}): non-finite policy")
-        heads.append({"params": head})
+        heads.append(head)
         curves.append([r for _, r in log])
         frames += (log[-1][0] if log else 0) + len(log) * int(kw.get("num_eval_envs", 128)) * config.es.episode_length
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *heads)

@@ -420,7 +420,8 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
     level = s.hierarchy.depth
     out.log("added", object=lvl.name, kind=lvl.kind, level=level, num_options=oset.num_options,
             extrinsic_per_option=_rounded(sc, 4), best=best, threshold=cfg.reward_threshold,
-            score_frames=score_frames, **({"score_episodes": episodes} if cfg.stop_rule == "score" else {}), stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4))
+            score_frames=score_frames, **({"score_episodes": episodes} if cfg.stop_rule == "score" else {}),
+            stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4))
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
             f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
     if best_bound >= cfg.reward_threshold:
@@ -440,6 +441,7 @@ def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, i
     total, n, r = np.zeros(h.num_top), 0, 0
     while n < cfg.score_envs:
         m = min(batch, cfg.score_envs - n)
+        # Round 0 uses the key itself: with score_batch 0 the episodes are those of one call, as before.
         ret = rollouts.score_options(ctx.env, ctx.env_params, key if r == 0 else jax.random.fold_in(key, r), h, m,
                                      cfg.score_steps, greedy=cfg.score_greedy)
         total, n, r = total + np.asarray(ret, np.float64) * m, n + m, r + 1
