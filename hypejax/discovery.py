@@ -80,6 +80,8 @@ __all__ = [
     "PADDLE_SEARCH",
     "discover_masked",
     "BALL_SEARCH",
+    "REWARD_PARTNER_SEARCH",
+    "CHANGES",
     "vision_loss",
     "source_eligibility",
     "discover",
@@ -94,6 +96,7 @@ __all__ = [
 BAD_FITNESS = 1e3
 
 CHANGEPOINT_METHODS = ("direction", "champ")
+CHANGES = ("motion", "given")
 ALGORITHMS = ("cma_es", "sep_cma_es")
 
 
@@ -114,6 +117,14 @@ class DiscoveryConfig:
         min_moving: fraction of steps that must move (> 0.5 px) before the
             stationary penalty vanishes.
         eps_f1: Eq. (4): an object is found when F1 > eps_f1.
+        changes: ``"motion"``: c are the candidate's own changepoints (Eq. 1);
+            ``"given"``: c are the caller's (``discover(changes=...)``), e.g.
+            the extrinsic reward's changepoints, and e the proximity of the
+            (object) source to the candidate: the search finds the object
+            whose nearness to the source coincides with those changes, as
+            Sec. IV.A's reward proposal tests for state slices -- the way to
+            an object that never moves (the pusher's target), which motion
+            cannot reveal. F1 then counts every valid frame.
 
     Search:
         extractor: the candidate network's static config.
@@ -148,6 +159,7 @@ class DiscoveryConfig:
     static_weight: float = 1.0
     min_moving: float = 0.05
     eps_f1: float = 0.3
+    changes: str = "motion"
     algorithm: str = "cma_es"
     population: int = 24
     generations: int = 40
@@ -168,6 +180,8 @@ class DiscoveryConfig:
             raise TypeError(f"DiscoveryConfig.champ must be a ChampConfig, got {type(self.champ).__name__}")
         if self.changepoints not in CHANGEPOINT_METHODS:
             raise ValueError(f"DiscoveryConfig.changepoints must be one of {CHANGEPOINT_METHODS}, got {self.changepoints!r}")
+        if self.changes not in CHANGES:
+            raise ValueError(f"DiscoveryConfig.changes must be one of {CHANGES}, got {self.changes!r}")
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"DiscoveryConfig.algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
         for name, lo in (("population", 2), ("generations", 1), ("window", 3), ("num_windows", 1), ("chunk", 1), ("patience", 1)):
@@ -215,6 +229,26 @@ BALL_SEARCH = DiscoveryConfig(
     generations=60,
     window=64,
     num_windows=12,
+)
+# The partner of the reward's changes (Sec. IV.A from pixels), found from the
+# newest object's proximity to it at those changes. It may never move within
+# an episode: no stationary penalty and no jump hinge (it moves at resets,
+# which no step spans); Eq. (1)'s smoothness term favours a resting readout.
+# Proximity is scored as the reward proposal's (12 px; the loop sets it from
+# RewardProposalConfig.eps_prox).
+REWARD_PARTNER_SEARCH = DiscoveryConfig(
+    changes="given",
+    eps_prox=12.0,
+    static_weight=0.0,
+    jump_weight=0.0,
+    # Proximity lasts the few steps of the approach and beyond: the true
+    # target scored F1 0.15 on pusher frames (the reward proposal's
+    # precision test, >= 0.5, then decides on the pair).
+    eps_f1=0.05,
+    generations=40,
+    window=64,
+    num_windows=12,
+    activity_radius=None,
 )
 
 
@@ -273,6 +307,7 @@ def vision_loss(
     e: jax.Array,
     config: DiscoveryConfig = DiscoveryConfig(),
     valid: jax.Array | None = None,
+    changes: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """The discovery loss of one trajectory or a batch of windows.
 
@@ -283,6 +318,8 @@ def vision_loss(
         config: static config (loss weights, changepoint method).
         valid: optional bool[..., L]; False marks frames to ignore (e.g. the
             first frame after a reset): no step and no changepoint uses them.
+        changes: bool[..., L], the changepoints c when ``config.changes`` is
+            ``"given"`` (required then, refused otherwise).
 
     Returns:
         ``(loss, f1)``, f32 scalars. F1 is pooled over all windows (one F1 of
@@ -303,8 +340,18 @@ def vision_loss(
     t2 = traj.reshape((-1, L, 2))
     e2 = e.reshape((-1, L))
     v2 = jnp.ones(e2.shape, bool) if valid is None else jnp.broadcast_to(jnp.asarray(valid, bool), e.shape).reshape((-1, L))
-    c2 = jax.vmap(lambda x, v: _changepoints(x, config, v))(t2, v2)
-    det = jax.vmap(_detectable)(v2)
+    if config.changes == "given":
+        if changes is None or jnp.shape(changes) != e.shape:
+            raise ValueError(f"changes='given' needs changes of shape {e.shape}, got "
+                             f"{None if changes is None else jnp.shape(changes)}")
+        # Given changes need no neighbouring frames to be seen (a reward
+        # change is often an episode's last transition).
+        c2, det = jnp.asarray(changes, bool).reshape((-1, L)) & v2, v2
+    else:
+        if changes is not None:
+            raise ValueError("changes are given, but DiscoveryConfig.changes is 'motion'")
+        c2 = jax.vmap(lambda x, v: _changepoints(x, config, v))(t2, v2)
+        det = jax.vmap(_detectable)(v2)
     f1 = ia.f1_score(c2.reshape(-1), e2.reshape(-1), config.f1_tolerance, det.reshape(-1))
     step = jnp.sqrt(jnp.sum((t2[:, 1:] - t2[:, :-1]) ** 2, axis=-1) + 1e-12)  # [B, L-1]
     sm = (v2[:, 1:] & v2[:, :-1]).astype(jnp.float32)
@@ -392,7 +439,8 @@ def _make_population_eval(config: DiscoveryConfig, unflatten, abstract: bool):
         params = unflatten(flat)
         traj = ex.apply_preprocessed(params, xw, ecfg, config.chunk).reshape(W, L, 2)
         e = ew if abstract else jax.vmap(lambda s, t: ia.proximity_eligible(s, t, config.eps_prox))(sw, traj)
-        loss, f1 = vision_loss(traj, e, config)
+        # With given changes (object sources only) e_all carries them.
+        loss, f1 = vision_loss(traj, e, config, changes=ew if config.changes == "given" else None)
         bad = ~jnp.isfinite(loss)
         return jnp.where(bad, BAD_FITNESS, loss), jnp.where(bad, 0.0, f1), traj
 
@@ -457,7 +505,7 @@ def _make_full_loss(config: DiscoveryConfig, abstract: bool):
     @jax.jit
     def full_loss(traj, e_all, src, valid):
         e = e_all if abstract else ia.proximity_eligible(src, traj, config.eps_prox)
-        loss, f1 = vision_loss(traj, e, config, valid)
+        loss, f1 = vision_loss(traj, e, config, valid, changes=e_all if config.changes == "given" else None)
         return _bad_fitness(loss), f1
 
     return full_loss
@@ -520,6 +568,7 @@ def discover(
     mask_size: tuple[int, int] | int = (6, 11),
     background: jax.Array | float | str = "median",
     init_params: Any = None,
+    changes: jax.Array | None = None,
     verbose: bool = True,
 ) -> DiscoveryResult:
     """Learn an extractor phi_tar for the object the source interacts with.
@@ -541,6 +590,9 @@ def discover(
             temporal median of the frames), a scalar or an [H, W] image.
         init_params: optional extractor params for the first run's mean
             (default: a random init).
+        changes: bool[T], the changepoints of ``config.changes="given"``
+            (e.g. ``proposal.reward_changepoints``); windows are then drawn
+            in proportion to the changes they hold.
         verbose: print one progress line per generation.
 
     Returns:
@@ -577,9 +629,26 @@ def discover(
     ecfg = config.extractor
     x, e_all, src = prepare_search(frames, source, ecfg, abstract)
     valid = jnp.asarray(_valid_mask(done_np))
+    given = config.changes == "given"
+    if given:
+        if abstract:
+            raise ValueError("changes='given' needs an object source (its proximity to the candidate is e)")
+        if changes is None or np.shape(changes) != (T,):
+            raise ValueError(f"changes='given' needs changes of shape ({T},), got "
+                             f"{None if changes is None else np.shape(changes)}")
+        e_all = jnp.asarray(changes, bool)
+    elif changes is not None:
+        raise ValueError("changes are given, but DiscoveryConfig.changes is 'motion'")
 
-    # Window sampling weights: activity near an object source, else uniform.
-    if not abstract and config.activity_radius is not None:
+    # Window sampling weights: the given changes they hold; activity near an
+    # object source; else uniform.
+    if given:
+        cs = np.concatenate([[0.0], np.cumsum(np.asarray(changes, np.float64))])
+        wsum = cs[starts_pool + L] - cs[starts_pool]
+        if wsum.sum() == 0:
+            raise ValueError("changes='given': no window of the data holds a change")
+        weights = wsum + 1e-3 * wsum.mean()
+    elif not abstract and config.activity_radius is not None:
         act = np.asarray(jax.jit(_activity, static_argnums=(2, 3))(x, src, float(config.activity_radius), ecfg.pool))
         cs = np.concatenate([[0.0], np.cumsum(act)])
         wsum = cs[starts_pool + L - 1] - cs[starts_pool]
@@ -739,6 +808,7 @@ def discover_masked(
     done: jax.Array | None = None,
     mask_size: tuple[int, int] = (6, 11),
     masked_positions: Any = None,
+    changes: Any = None,
 ) -> tuple[DiscoveryResult, pe.Perception]:
     """:func:`discover` with the learned objects ``masked`` (their
     :class:`hypejax.perception.Perception` s) painted over (Sec. III.A), and
@@ -746,14 +816,15 @@ def discover_masked(
     that paints them over at run time too, so it sees frames as in discovery.
     ``frames`` [T, H, W]; ``source`` as in :func:`discover`;
     ``masked_positions``: their positions on ``frames`` (f32[T, 2] each) when
-    the caller has them already, else located here."""
+    the caller has them already, else located here; ``changes`` as in
+    :func:`discover`."""
     frames = jnp.asarray(frames)
     bg = ex.background_frame(frames)
     if masked_positions is None:
         masked_positions = [pe.positions(p, frames) for p in masked]
     pos = jnp.stack([jnp.asarray(x) for x in masked_positions], axis=1) if masked else None
     res = discover(frames, source, config, key, done=done, mask_positions=pos, mask_size=tuple(mask_size),
-                   background=bg, verbose=False)
+                   background=bg, changes=changes, verbose=False)
     fn = pe.MaskedExtractor(config=config.extractor, masks=tuple(p.extractor for p in masked),
                             mask_size=tuple(mask_size))
     params = {"net": res.params, "masks": {str(i): p.params for i, p in enumerate(masked)}, "background": bg}

@@ -186,6 +186,12 @@ class EvaluationConfig:
       causal_test: False confirms every option with a finite measurement,
         skipping Eq. (8) (an ablation of the test; also how the loop's tests
         force a level to be added).
+      retry_failed: times the hypotheses whose options fail Eq. (8) are
+        learned again, alone, from a fresh start with the same budget per
+        option (``scaled(failed / K)``); their heads and measurements replace
+        the failed ones. A head can fail because it never met its first
+        interaction in its share of the budget (one push direction of the
+        pusher's block in ~1 run of 10), not because its hypothesis is wrong.
       eval_envs: environments run in parallel to measure the options.
       eval_steps: env steps per environment (the same for the random policy).
       eval_greedy: measure the learned option with argmax actions instead of
@@ -226,6 +232,7 @@ class EvaluationConfig:
     option_env: OptionEnvConfig = OptionEnvConfig()
     eps_causal: float = 0.05
     causal_test: bool = True
+    retry_failed: int = 0
     brax: tuple = ()
     eval_envs: int = 8
     eval_steps: int = 200
@@ -254,6 +261,9 @@ class EvaluationConfig:
             raise TypeError(
                 f"option_env must be an OptionEnvConfig, got {type(self.option_env).__name__}"
             )
+        if not (isinstance(self.retry_failed, (int, np.integer)) and not isinstance(self.retry_failed, bool)
+                and self.retry_failed >= 0):
+            raise ValueError(f"EvaluationConfig.retry_failed must be an int >= 0, got {self.retry_failed!r}")
         for f in ("eval_envs", "eval_steps", "embed_dim", "duration"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
@@ -293,6 +303,26 @@ class EvaluationConfig:
                              "set causal_test=False)")
         if not isinstance(self.causal_test, (bool, np.bool_)):
             raise TypeError(f"EvaluationConfig.causal_test must be a bool, got {self.causal_test!r}")
+
+    def scaled(self, factor: float) -> "EvaluationConfig":
+        """The same learner with ``factor`` times its training budget (env
+        frames): PPO's ``total_timesteps``, CMA-ES's ``max_frames`` (its
+        ``num_generations`` where ``max_frames`` is 0, no budget; every
+        ``es_ladder`` class's ``max_frames``), a brax learner's
+        ``num_timesteps``; the causal test's rollouts are unchanged."""
+        if not (np.isfinite(factor) and factor > 0):
+            raise ValueError(f"EvaluationConfig.scaled: factor must be a finite number > 0, got {factor!r}")
+        grow = lambda n: max(int(round(n * factor)), 1)
+        brax = self.brax
+        if self.learner in BRAX_AGENTS:
+            brax = tuple((k, v) for k, v in self.brax if k != "num_timesteps") + (
+                ("num_timesteps", grow(brax_arguments(self)["num_timesteps"])),)
+        return dataclasses.replace(
+            self, ppo=dataclasses.replace(self.ppo, total_timesteps=grow(self.ppo.total_timesteps)),
+            es=(dataclasses.replace(self.es, max_frames=grow(self.es.max_frames)) if self.es.max_frames
+                else dataclasses.replace(self.es, num_generations=grow(self.es.num_generations))),
+            es_ladder=tuple(dataclasses.replace(r, max_frames=grow(r.max_frames)) for r in self.es_ladder),
+            brax=brax)
 
 
 # ------------------------------------------------------------------ causal test
@@ -440,7 +470,9 @@ class EvaluationResult:
       of ``EvaluationConfig.es_ladder``) a tuple of (field, value) pairs:
       ``inputs``, ``hidden``, ``train_frames``, ``learned`` (Eq. 8's
       E[g | pi_k]) and ``passed`` (options that passed); the last one tried
-      is the one returned unless an earlier one passed more options.
+      is the one returned unless an earlier one passed more options. With
+      ``retry_failed``, one more entry per retry: ``retried`` (the option
+      indices learned again), ``train_frames``, ``learned``, ``passed``.
     """
 
     option_set: Any
@@ -749,6 +781,23 @@ def learn_option_set(
         _, net, params, metrics, r_learned, h_learned, x_learned, n_learned, causal = best
     if not (np.isfinite(np.asarray(r_learned)).all()):
         raise FloatingPointError(f"option set {config.name!r}: non-finite intrinsic return")
+    failed = np.flatnonzero(~np.asarray(causal.passed))
+    if config.retry_failed and failed.size:
+        again = learn_option_set(
+            jax.random.fold_in(key, 1), env, env_params, hierarchy, source, target,
+            hypotheses.replace(means=hypotheses.means[failed], eps=hypotheses.eps[failed],
+                               counts=hypotheses.counts[failed]),
+            dataclasses.replace(config.scaled(failed.size / hypotheses.num), retry_failed=config.retry_failed - 1))
+        put = lambda a, b: jnp.asarray(a).at[failed].set(jnp.asarray(b, jnp.asarray(a).dtype))
+        params = jax.tree.map(put, params, again.trained.params)
+        r_learned, r_random = put(r_learned, again.causal.learned), put(r_random, again.causal.random)
+        h_learned, h_random = put(h_learned, again.hit_learned), put(h_random, again.hit_random)
+        x_learned, n_learned = put(x_learned, again.extrinsic_learned), put(n_learned, again.steps_learned)
+        causal = causal_test(r_learned, r_random, _threshold(config))
+        train_frames, eval_frames = train_frames + again.train_frames, eval_frames + again.eval_frames
+        ladder.append((("retried", tuple(int(i) for i in failed)), ("train_frames", again.train_frames),
+                       ("learned", tuple(np.asarray(again.causal.learned).round(4).tolist())),
+                       ("passed", int(np.asarray(again.causal.passed).sum()))))
 
     trained = hier.option_set(
         source, target, hypotheses, net, params, oenv.num_actions,

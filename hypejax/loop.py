@@ -14,7 +14,9 @@ runs next, and every stage is a pure function ``stage(ctx, state, key) ->
             if confirmed: add it to H; stop on high reward, else
                 record data with the new options and start again from the
                 primitive actions
-        (the pusher: the reward object, Sec. IV.A, once per D)
+        (the pusher: the reward object, Sec. IV.A, once per D; a reward
+        level below the threshold is learned again, max_relearns times,
+        and then the loop ends on the best: nothing joins above it)
         every source tried without a new object: record more data, retry
 
 Perception: ``"pixels"``: positions come ONLY from extractors the loop learned
@@ -104,6 +106,12 @@ class HyPEConfig:
     makes a displacement no physical motion has."""
     reward_proposal: prop.RewardProposalConfig = prop.RewardProposalConfig()
     """The reward object's proposal (Sec. IV.A)."""
+    discovery_reward: disc.DiscoveryConfig | None = disc.REWARD_PARTNER_SEARCH
+    """Pixels: the search for the object whose proximity to the newest object
+    coincides with the extrinsic reward's changepoints (``changes="given"``;
+    its ``eps_prox`` is set to ``reward_proposal.eps_prox``), a partner for the
+    reward object beside the learned objects: a resting object (the pusher's
+    target) is never found by motion. None: learned objects only."""
     reward_evaluation: Any = None
     """The reward object's option set (an ``EvaluationConfig`` rewarding the
     extrinsic reward's changes), tried once per D when no source yields a new
@@ -139,6 +147,13 @@ class HyPEConfig:
     """Most option sets tried (evaluations) in one run."""
     max_retries: int = 0
     """Times to record more data and start again when every source failed."""
+    max_relearns: int = 0
+    """Times a reward level that fails Eq. (8) or scores below the threshold is
+    learned again from scratch (nothing can join the chain above it, so more
+    data would change nothing); the best-scoring one is kept."""
+    relearn_scale: float = 2.0
+    """Each re-learn gets this many times the training budget of the try before
+    (``EvaluationConfig.scaled``)."""
     max_stages: int | None = None
     """Stop after this many stages in this call (not hashed: the run resumes)."""
 
@@ -162,10 +177,18 @@ class HyPEConfig:
             bad("score_batch", "an int >= 0")
         if not (is_int(self.max_retries) and self.max_retries >= 0):
             bad("max_retries", "an int >= 0")
+        if not (is_int(self.max_relearns) and self.max_relearns >= 0):
+            bad("max_relearns", "an int >= 0")
+        if not (np.isfinite(self.relearn_scale) and self.relearn_scale > 0):
+            bad("relearn_scale", "a finite number > 0")
         if self.max_stages is not None and not (is_int(self.max_stages) and self.max_stages >= 0):
             bad("max_stages", "None or an int >= 0")
         if not (self.hold_mean >= 1):
             bad("hold_mean", ">= 1 (steps)")
+        if self.discovery_reward is not None and not (isinstance(self.discovery_reward, disc.DiscoveryConfig)
+                                                      and self.discovery_reward.changes == "given"):
+            raise ValueError("HyPEConfig.discovery_reward must be None or a DiscoveryConfig with changes='given', "
+                             f"got {self.discovery_reward!r}")
         if not isinstance(self.evaluation, tuple) or len(self.evaluation) < 1:
             raise ValueError("HyPEConfig.evaluation must be a non-empty tuple (one config per level)")
         props = self.proposal if isinstance(self.proposal, tuple) else (self.proposal,)

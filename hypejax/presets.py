@@ -129,14 +129,16 @@ PUSHER_GRIPPER_OPTIONS = EvaluationConfig(
 # embedding cannot tell the offset row from the position rows when the
 # gripper is next to the block, the moment a push is decided. Gripper (8 px)
 # and block (6 px) centres are 7 px apart when they touch, and the gripper
-# moves 3 px within the step that pushes: eps_prox 10.
+# moves 3 px within the step that pushes: eps_prox 10. A head that fails
+# Eq. (8) is learned once more on its own 200k steps: in 1 run of 10 one push
+# direction never took off, and without it no chooser reaches the target.
 PUSHER_BLOCK_OPTIONS = EvaluationConfig(
     learner="ppo",
     ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=800_000, lr=1e-3, ent_coef=0.01, gamma=0.95),
     option_env=OptionEnvConfig(switch_every=50, eps_prox=PUSHER.eps_prox_state, use_changepoint=False,
                                rel_scale=10.0),
     eps_causal=0.02, eval_envs=16, eval_steps=300, embed_dim=256, name="block",
-    network="mlp", mlp_hidden=(128, 128),
+    network="mlp", mlp_hidden=(128, 128), retry_failed=1,
 )
 # The reward option (Sec. IV.A): over the block options, rewarded when the
 # extrinsic reward changes by the proposed +1 while the block is near the
@@ -239,6 +241,10 @@ PUSHER_LOOP = HyPEConfig(
     score_steps=300,
     frame_budget=5_000_000,
     max_iterations=6,
+    # A reward level below 0.9 is learned once more on twice the budget
+    # (400k): on four block sets whose first reward option scored 0.53-0.78,
+    # the one learned on 400k succeeded in 0.78-0.89 of test episodes.
+    max_relearns=1,
 )
 # The quick reward stage is shrunk to exercise the stage, not to pass it.
 PUSHER_LOOP_QUICK = {

@@ -95,7 +95,10 @@ class LoopState:
     of sources; ``needs_data``: record with the current H before the next
     discovery; ``stage``: the index of the next stage; ``ledger``: frames per
     stage name; ``curve``: ``(frames, best extrinsic score)`` pairs;
-    ``reward_data``: len(data) when the reward object was last tried."""
+    ``reward_data``: len(data) when the reward object was last tried;
+    ``relearns``: times the reward level was learned again (``max_relearns``);
+    ``kept``: ``(score, hierarchy, levels)`` of the best-scoring reward level
+    while a new one is learned, or ()."""
 
     hierarchy: hi.Hierarchy
     objects: tuple = ()
@@ -112,6 +115,8 @@ class LoopState:
     iterations: int = 0
     retries: int = 0
     reward_data: int = -1
+    relearns: int = 0
+    kept: tuple = ()
     finished: bool = False
     success: bool = False
     reason: str = ""
@@ -295,8 +300,11 @@ def propose_reward(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopStat
     s = dataclasses.replace(s, reward_data=len(s.data))
     newest = s.objects[-1]
     a = pe.positions(newest.perception, data.obs)
+    partners = _reward_partners(ctx, s)
+    if cfg.perception == "pixels" and cfg.discovery_reward is not None:
+        partners += _search_reward_partner(ctx, s, data, key, out)
     best = None
-    for name, p in _reward_partners(ctx, s):
+    for name, p in partners:
         h = prop.propose_reward(a, pe.positions(p, data.obs), data.reward, cfg.reward_proposal, data.done)
         diag = dict(h.diagnostics)
         out.log("reward_proposal", source=newest.name, target=name, num=h.num,
@@ -311,6 +319,34 @@ def propose_reward(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopStat
         return _sources_exhausted(ctx, s, out, "no reward hypothesis")
     name, p, f1, h = best
     return dataclasses.replace(s, candidate=Candidate("reward", newest.name, "reward", float(f1), p, name, h)), out
+
+
+def _search_reward_partner(ctx: Context, s: LoopState, data: Any, key: jax.Array,
+                           out: Events) -> list[tuple[str, pe.Perception]]:
+    """Pixels: the CMA-ES search for an object whose proximity to the newest
+    object coincides with the extrinsic reward's changepoints (the learned
+    objects masked); ``[(name, perception)]`` when Eq. (4)'s test passes, else
+    []. The object is a partner of the reward object only: no level controls it."""
+    cfg, t0 = ctx.config, time.perf_counter()
+    changes = prop.reward_changepoints(np.asarray(data.reward, np.float64), np.asarray(data.done))
+    name = f"obj{len(s.objects) + 1}"
+    if not changes.any():
+        out.log("reward_partner_discovery", source=s.objects[-1].name, found=False,
+                why="the extrinsic reward never changes in D")
+        return []
+    dconf = dataclasses.replace(cfg.discovery_reward, eps_prox=cfg.reward_proposal.eps_prox)
+    masked = tuple(o.perception for o in s.objects)
+    pos = [pe.positions(p, data.obs) for p in masked]
+    res, p = disc.discover_masked(data.obs, jnp.asarray(pos[-1]), dconf, key, masked, done=jnp.asarray(data.done),
+                                  mask_size=cfg.mask_size, masked_positions=pos, changes=changes)
+    found, f1 = bool(res.found), float(res.f1)
+    out.curve("reward_partner_discovery", best_loss=res.best_loss, best_f1=res.best_f1, mean_loss=res.mean_loss)
+    out.log("reward_partner_discovery", source=s.objects[-1].name, target=name, masked=[o.name for o in s.objects],
+            changes=int(changes.sum()), f1=f1, eps_f1=dconf.eps_f1, found=found,
+            generations=int(res.best_loss.shape[0]), wall_s=round(time.perf_counter() - t0, 2))
+    out.say(f"reward partner discovery near {s.objects[-1].name}: F1 {f1:.3f} vs eps_F1 {dconf.eps_f1:.3f} -> "
+            + (f"object {name}" if found else "none (Eq. 4)"))
+    return [(name, p)] if found else []
 
 
 def _reward_partners(ctx: Context, s: LoopState) -> list[tuple[str, pe.Perception]]:
@@ -339,6 +375,8 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     name = "evaluate_reward" if reward else f"evaluate_{cand.name}"
     if reward:
         sub, src_p, econf = s.hierarchy, s.objects[-1].perception, cfg.reward_evaluation
+        if s.relearns:
+            econf = econf.scaled(cfg.relearn_scale ** s.relearns)
     else:
         src_p = s.sources()[s.source][1]
         sub = _controller(ctx, s, cand.source)
@@ -373,8 +411,9 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     if not confirmed:
         out.log("abandon", source=cand.source, target=target["target"], why="causal test failed (Eq. 8)")
         if reward:
-            s = dataclasses.replace(s, candidate=None)
-            s, out = _sources_exhausted(ctx, s, out, "reward option set failed the causal test")
+            s = _improve_reward(ctx, s, out, cand, None, "failed the causal test (Eq. 8)")
+            if s.candidate is None and not s.finished:
+                s, out = _sources_exhausted(ctx, s, out, "reward option set failed the causal test")
         else:
             s, out = _next_source(ctx, s, out, "causal test failed")
     else:
@@ -382,9 +421,9 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
             s = dataclasses.replace(s, objects=s.objects + (
                 LearnedObject(cand.name, cand.source, level, cand.f1, cand.perception),))
         lvl = Level(cand.name, cand.source, cand.partner if reward else cand.name, cand.kind)
-        s = _add_level(ctx, s, out, res, lvl, key)
+        s = _add_level(ctx, s, out, res, lvl, key, cand)
     if not s.finished and s.iterations >= cfg.max_iterations:
-        s = finish(s, out, f"iteration limit ({cfg.max_iterations} evaluations) reached")
+        s = finish(_restore_kept(s, out), out, f"iteration limit ({cfg.max_iterations} evaluations) reached")
     return s, out
 
 
@@ -399,7 +438,8 @@ def _controller(ctx: Context, s: LoopState, src_name: str) -> hi.Hierarchy | Non
     return None
 
 
-def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, key: jax.Array) -> LoopState:
+def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, key: jax.Array,
+               cand: Candidate) -> LoopState:
     """Put the confirmed option set on top of H and decide (``stop_rule``):
     stop on high extrinsic reward, else record data with the new options."""
     cfg = ctx.config
@@ -427,7 +467,51 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
     if best_bound >= cfg.reward_threshold:
         what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
         return finish(s, out, f"option of {lvl.name} {what} {best_bound:.3f} >= {cfg.reward_threshold}", True)
+    if lvl.kind == "reward":
+        # Nothing joins the chain above a reward level, so data recorded
+        # with it could change no later decision: learn it again or stop.
+        return _improve_reward(ctx, s, out, cand, best_bound, f"scores {best_bound:.3f} < {cfg.reward_threshold}")
     return dataclasses.replace(s, needs_data=True)
+
+
+def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, score: float | None,
+                    why: str) -> LoopState:
+    """A reward level that is not good enough (``score`` None: it failed
+    Eq. 8 and is not on H; else it is H's top level and scored ``score``).
+    Alg. 1 may improve a level while the loop runs: learn it again from
+    scratch with ``relearn_scale`` times the budget of the last try, up to
+    ``max_relearns`` times, keeping the best-scoring level; then stop on the
+    best (candidate None and not finished: no reward level was ever
+    confirmed, the caller goes on)."""
+    cfg, kept = ctx.config, s.kept
+    if score is not None:
+        if not kept or score > kept[0]:
+            kept = (float(score), s.hierarchy, s.levels)
+        s = dataclasses.replace(s, hierarchy=hi.hierarchy(s.hierarchy.num_primitives, tuple(s.hierarchy.levels[:-1])),
+                                levels=s.levels[:-1])
+    s = dataclasses.replace(s, candidate=None, kept=kept)
+    if s.relearns < cfg.max_relearns:
+        factor = float(cfg.relearn_scale ** (s.relearns + 1))
+        out.log("relearn", target="reward", attempt=s.relearns + 1, max_relearns=cfg.max_relearns,
+                budget_factor=factor, why=why, kept_score=kept[0] if kept else None)
+        out.say(f"the reward level {why}: learning it again with {factor:g}x the budget "
+                f"({s.relearns + 1} of {cfg.max_relearns})")
+        return dataclasses.replace(s, candidate=cand, relearns=s.relearns + 1)
+    if not kept:
+        return s
+    best = kept[0]
+    return finish(_restore_kept(s, out), out, f"the best reward level scores {best:.3f} < {cfg.reward_threshold} "
+                                              "and no level can be added above it")
+
+
+def _restore_kept(s: LoopState, out: Events) -> LoopState:
+    """Put the kept best reward level back on top of H (no-op without one)."""
+    if not s.kept:
+        return s
+    score, h, levels = s.kept
+    out.log("kept", object=levels[-1].name, score=score, relearns=s.relearns)
+    return dataclasses.replace(s, hierarchy=h, levels=levels, kept=(), candidate=None,
+                               curve=s.curve + ((s.frames, score),))
 
 
 def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, int]:

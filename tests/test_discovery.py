@@ -285,3 +285,64 @@ def test_masked_paddle_with_restarts(paddle, breakout_data):
     )
     assert float(result.f1) < dc.PADDLE_SEARCH.eps_f1
     assert len(result.best_loss) > dc.PADDLE_SEARCH.patience  # it did search
+
+
+def _reward_scene(episodes=20, length=80, seed=0):
+    """Synthetic frames: a resting 10x10 target (1.0), a 6x6 source (0.66)
+    that in 2 of 3 episodes drives into it over the last 20 frames (a change
+    on the episode's last frame), and an 8x8 distractor (0.33) on a random
+    walk. Returns frames, source positions, changes, done, target positions."""
+    rng = np.random.default_rng(seed)
+    T = episodes * length
+    frames = np.zeros((T, 84, 84), np.float32)
+    src, tar = np.zeros((T, 2), np.float32), np.zeros((T, 2), np.float32)
+    changes, done = np.zeros(T, bool), np.zeros(T, bool)
+
+    def box(f, c, size, v):
+        r, q = int(round(c[0])) - size // 2, int(round(c[1])) - size // 2
+        f[max(r, 0):max(r + size, 0), max(q, 0):max(q + size, 0)] = v
+
+    for ep in range(episodes):
+        t0 = ep * length
+        goal = np.array([rng.integers(8, 20), rng.integers(12, 72)], np.float32)
+        s = np.array([rng.integers(50, 76), rng.integers(10, 74)], np.float32)
+        d = np.array([rng.integers(20, 64), rng.integers(10, 74)], np.float32)
+        hit = ep % 3 != 2
+        wander = rng.normal(0, 1.5, (length, 2))
+        for t in range(length):
+            left = length - 1 - t
+            if hit and left < 20:
+                s = s + (goal + np.array([8.0, 0.0]) - s) / (left + 1)  # arrives beside it at the end
+            else:
+                s = np.clip(s + wander[t], [35, 8], [76, 76])
+            d = np.clip(d + rng.normal(0, 2.0, 2), [20, 6], [78, 78])
+            f = frames[t0 + t]
+            box(f, d, 8, 0.33)
+            box(f, goal, 10, 1.0)
+            box(f, s, 6, 0.66)
+            src[t0 + t], tar[t0 + t] = s, goal
+        changes[t0 + length - 1] = hit
+        done[t0 + length - 1] = True
+    return frames, src, changes, done, tar
+
+
+def test_given_changes_find_the_resting_partner_of_the_source():
+    frames, src, changes, done, tar = _reward_scene()
+    cfg = dataclasses.replace(dc.REWARD_PARTNER_SEARCH, generations=20, restarts=0)
+    res = dc.discover(frames, src, cfg, jax.random.PRNGKey(0), done=done, changes=changes, verbose=False)
+    assert bool(res.found) and float(res.f1) > cfg.eps_f1
+    assert _within(res.trajectory, tar, 2.0).mean() >= 0.9
+    # The loss scores these changes, not the candidate's own changepoints:
+    # the source, which is near its partner at every change, still loses to it.
+    e_src = jnp.ones(frames.shape[0], bool)
+    _, f1_src = _vl(jnp.asarray(src), e_src, cfg, changes=jnp.asarray(changes))
+    assert float(res.f1) > float(f1_src)
+    with pytest.raises(ValueError, match="given"):
+        dc.discover(frames, src, cfg, jax.random.PRNGKey(0), done=done, verbose=False)
+    with pytest.raises(ValueError, match="object source"):
+        dc.discover(frames, np.zeros(frames.shape[0], np.int32), cfg, jax.random.PRNGKey(0), done=done,
+                    changes=changes, verbose=False)
+    with pytest.raises(ValueError, match="motion"):
+        dc.discover(frames, src, dc.BALL_SEARCH, jax.random.PRNGKey(0), done=done, changes=changes, verbose=False)
+    with pytest.raises(ValueError, match="changes"):
+        dc.DiscoveryConfig(changes="reward")

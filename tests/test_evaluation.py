@@ -140,6 +140,47 @@ def test_learn_option_set_deterministic(pusher, tiny_result):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_scaled_multiplies_every_training_budget_and_nothing_else():
+    ladder = (ev.PolicyClass("controlled", 0, 1000), ev.PolicyClass(None, 8, 3000))
+    es = ev.EvaluationConfig(learner="es", es=ESConfig(max_frames=500), es_ladder=ladder)
+    big = es.scaled(2.0)
+    assert big.es.max_frames == 1000 and [r.max_frames for r in big.es_ladder] == [2000, 6000]
+    assert big.ppo.total_timesteps == 2 * es.ppo.total_timesteps
+    assert dataclasses.replace(big, es=es.es, es_ladder=es.es_ladder, ppo=es.ppo) == es
+    unbounded = ev.EvaluationConfig(learner="es", es=ESConfig(num_generations=30, max_frames=0))
+    assert unbounded.scaled(3.0).es.num_generations == 90 and unbounded.scaled(3.0).es.max_frames == 0
+    brax = ev.EvaluationConfig(learner="brax-ars", es=ESConfig(hidden=0), brax=(("step_size", 0.01),))
+    args = ev.brax_arguments(brax.scaled(1.5))
+    assert args["num_timesteps"] == 30_000 and args["step_size"] == 0.01
+    assert TINY.scaled(2.0).eval_steps == TINY.eval_steps and TINY.scaled(2.0).ppo.total_timesteps == 128
+    with pytest.raises(ValueError, match="factor"):
+        TINY.scaled(0.0)
+
+
+def test_retry_failed_relearns_exactly_the_failed_heads(pusher, tiny_result):
+    env, params = pusher
+    failed = np.flatnonzero(~np.asarray(tiny_result.causal.passed))
+    assert failed.size  # 64 training steps: some option fails here
+    cfg = dataclasses.replace(TINY, retry_failed=1)
+    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                              pe.state_slice(0), GRIPPER, cfg)
+    # The failed hypotheses alone, on their share of the budget, with the retry's key.
+    sub = GRIPPER.replace(means=GRIPPER.means[failed], eps=GRIPPER.eps[failed], counts=GRIPPER.counts[failed])
+    alone = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 1), env, params, H.hierarchy(5),
+                                pe.primitive_actions(), pe.state_slice(0), sub, TINY.scaled(failed.size / 3))
+    ok = np.setdiff1d(np.arange(3), failed)
+    for a, b, c in zip(jax.tree.leaves(res.trained.params), jax.tree.leaves(tiny_result.trained.params),
+                       jax.tree.leaves(alone.trained.params)):
+        np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(b)[ok])
+        np.testing.assert_array_equal(np.asarray(a)[failed], np.asarray(c))
+    np.testing.assert_array_equal(np.asarray(res.causal.learned)[failed], np.asarray(alone.causal.learned))
+    np.testing.assert_array_equal(np.asarray(res.causal.passed)[ok], np.asarray(tiny_result.causal.passed)[ok])
+    assert res.frames == tiny_result.frames + alone.frames
+    assert dict(res.ladder[-1])["retried"] == tuple(int(i) for i in failed)
+    with pytest.raises(ValueError, match="retry_failed"):
+        dataclasses.replace(TINY, retry_failed=-1)
+
+
 def test_subset_keeps_heads_and_adds_to_hierarchy(tiny_result):
     trained = tiny_result.trained
     sub = H.subset(trained, np.array([False, True, True]))

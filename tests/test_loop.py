@@ -12,6 +12,7 @@ import dataclasses
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -279,8 +280,8 @@ def _tiny_reward_eval() -> ev.EvaluationConfig:
         name="reward")
 
 
-def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_level(tmp_path):
-    cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=4)
+def _at_reward_candidate(cfg):
+    """(ctx, state, proposal events) with the reward candidate proposed on a made-up D."""
     env, params = envs.make("Pusher")
     ctx = stages.Context(env, params, cfg)
     # Stages driven directly: Alg. 1 until the gripper's level is added.
@@ -310,6 +311,11 @@ def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_leve
     state = dataclasses.replace(state, data=(d,), source=len(state.sources()), needs_data=False, candidate=None)
     assert loop.next_stage(state)[0] == "propose_reward"
     state, events = stages.propose_reward(ctx, state, jax.random.PRNGKey(1))
+    return ctx, state, events
+
+
+def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_level(tmp_path):
+    ctx, state, events = _at_reward_candidate(tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=4))
     props = {f["target"]: f for e, f in events if e == "reward_proposal"}
     assert set(props) == {"s2", "s4"}
     assert props["s2"]["diagnostics"]["precision"] == props["s4"]["diagnostics"]["precision"] == 1.0
@@ -326,8 +332,85 @@ def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_leve
     assert top.source.start == 0 and top.target.start == 4 and top.num_actions == state.hierarchy.levels[0].num_options
     # Not a located object: the reward level adds no discovery source.
     assert [o.name for o in state.objects] == ["s0"]
-    # Added: Alg. 1 records data with the new options next (or has finished).
-    assert state.finished or loop.next_stage(state)[0] == "record"
+    # Nothing can be added above a reward level: the loop ends there, on its score.
+    assert state.finished and loop.next_stage(state) is None
+    assert state.success or "no level can be added above it" in state.reason
+
+
+def test_a_reward_level_below_the_threshold_is_learned_again_with_twice_the_budget(tmp_path):
+    # Threshold 2.0: one success per episode at most, so no reward level reaches it.
+    cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=6, max_relearns=1)
+    ctx, state, _ = _at_reward_candidate(cfg)
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(2))
+    first = [f for e, f in events if e == "evaluation"][-1]
+    scores = [f["best"] for e, f in events if e == "added"]
+    relearn = [f for e, f in events if e == "relearn"]
+    assert len(relearn) == 1 and relearn[0]["budget_factor"] == 2.0 and relearn[0]["attempt"] == 1
+    # The level is off H again, kept with its score, and the same candidate is next.
+    assert not state.finished and state.relearns == 1 and state.hierarchy.depth == 1
+    assert state.kept[0] == relearn[0]["kept_score"] and state.kept[1].depth == 2
+    assert state.candidate.kind == "reward" and loop.next_stage(state)[0] == "evaluate_reward"
+    # The state between the two tries survives a checkpoint.
+    checkpoint.save_tree(tmp_path / "s", state)
+    back, _ = checkpoint.load_tree(tmp_path / "s")
+    assert back.relearns == 1 and back.kept[0] == state.kept[0] and back.kept[2] == state.kept[2]
+    assert_trees_equal(back.kept[1], state.kept[1])
+    state, events = stages.evaluate(ctx, back, jax.random.PRNGKey(3))
+    second = [f for e, f in events if e == "evaluation"][-1]
+    # Twice the training steps (128 -> 256), the same causal-test rollouts.
+    assert second["frames"] - first["frames"] == 128
+    assert dict(state.ledger)["evaluate_reward"] == first["frames"] + second["frames"]
+    assert state.finished and not state.success and "best reward level" in state.reason
+    assert state.hierarchy.depth == 2 and state.levels[-1].kind == "reward" and state.kept == ()
+    scores += [f["best"] for e, f in events if e == "added"]
+    # The better of the two is on H and is the run's last score.
+    assert len(scores) == 2 and state.curve[-1][1] == max(scores)
+
+
+def test_max_relearns_and_relearn_scale_are_validated():
+    with pytest.raises(ValueError, match="max_relearns"):
+        tiny_pusher(max_relearns=-1)
+    with pytest.raises(ValueError, match="relearn_scale"):
+        tiny_pusher(relearn_scale=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _IntensityCentroid:
+    """A stand-in for a learned extractor: the centroid of the pixels of one intensity."""
+
+    value: float
+
+    def __call__(self, params, obs):
+        m = (jnp.abs(jnp.asarray(obs) - self.value) < 0.05).astype(jnp.float32)
+        n = jnp.maximum(m.sum(), 1.0)
+        return jnp.stack([(m.sum(1) * jnp.arange(84)).sum() / n + 0.5, (m.sum(0) * jnp.arange(84)).sum() / n + 0.5])
+
+
+def test_from_pixels_the_reward_partner_is_searched_and_becomes_the_reward_target():
+    from test_discovery import _reward_scene
+
+    frames, _, changes, done, tar = _reward_scene()
+    reward = changes.astype(np.float32)
+    cfg = tiny_pusher(env_name="Pusher-pixels", perception="pixels", reward_evaluation=_tiny_reward_eval(),
+                      discovery_reward=dataclasses.replace(disc.REWARD_PARTNER_SEARCH, generations=20, restarts=0))
+    env, params = envs.make("Pusher-pixels")
+    ctx = stages.Context(env, params, cfg)
+    objects = (stages.LearnedObject("obj1", "actions", 1, 0.9, pe.learned(_IntensityCentroid(0.33), None)),
+               stages.LearnedObject("obj2", "obj1", 2, 0.9, pe.learned(_IntensityCentroid(0.66), None)))
+    d = rollouts.Dataset(obs=frames, actions=np.zeros(len(frames), np.int32), options=np.zeros(len(frames), np.int32),
+                         done=done, life_lost=np.zeros(len(frames), bool), reward=reward)
+    state = stages.LoopState(hierarchy=hierarchy.hierarchy(env.num_actions), objects=objects, data=(d,))
+    state, events = stages.propose_reward(ctx, state, jax.random.PRNGKey(0))
+    search = [f for e, f in events if e == "reward_partner_discovery"][0]
+    assert search["found"] and search["changes"] == int(changes.sum()) and search["masked"] == ["obj1", "obj2"]
+    props = {f["target"]: f for e, f in events if e == "reward_proposal"}
+    assert set(props) == {"obj1", "obj3"}
+    # The resting object the search found is the partner; the wandering one is not.
+    assert state.candidate.kind == "reward" and state.candidate.partner == "obj3"
+    found = pe.positions(state.candidate.perception, frames)
+    assert np.mean(np.linalg.norm(found - tar, axis=1) <= 3.0) >= 0.9
+    with pytest.raises(ValueError, match="discovery_reward"):
+        tiny_pusher(discovery_reward=disc.BALL_SEARCH)
 
 
 def test_reward_evaluation_is_validated():
