@@ -125,6 +125,13 @@ class DiscoveryConfig:
             Sec. IV.A's reward proposal tests for state slices -- the way to
             an object that never moves (the pusher's target), which motion
             cannot reveal. F1 then counts every valid frame.
+        change_weight: with given changes, the score is F_beta = (1 + b^2) P R
+            / (b^2 R + P), b = change_weight, P the fraction of changes at
+            which the source is near the candidate and R the fraction of near
+            times that are changes (b = 1: F1). b > 1 weighs P: the partner is
+            near the source at almost every change, but may be near it at
+            other times too (a block left beside the pusher's target), while a
+            spurious candidate is near it at few times and few changes.
 
     Search:
         extractor: the candidate network's static config.
@@ -160,6 +167,7 @@ class DiscoveryConfig:
     min_moving: float = 0.05
     eps_f1: float = 0.3
     changes: str = "motion"
+    change_weight: float = 1.0
     algorithm: str = "cma_es"
     population: int = 24
     generations: int = 40
@@ -192,6 +200,9 @@ class DiscoveryConfig:
             raise ValueError(f"DiscoveryConfig.restarts must be an int >= 0, got {self.restarts!r}")
         if not isinstance(self.f1_tolerance, int) or self.f1_tolerance < 0:
             raise ValueError(f"DiscoveryConfig.f1_tolerance must be an int >= 0, got {self.f1_tolerance!r}")
+        if not (isinstance(self.change_weight, (int, float)) and np.isfinite(self.change_weight)
+                and self.change_weight > 0):
+            raise ValueError(f"DiscoveryConfig.change_weight must be a finite number > 0, got {self.change_weight!r}")
         for name in ("eps_prox", "lam", "jump_max", "jump_weight", "static_weight", "direction_threshold", "min_improvement"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -241,9 +252,12 @@ REWARD_PARTNER_SEARCH = DiscoveryConfig(
     eps_prox=12.0,
     static_weight=0.0,
     jump_weight=0.0,
-    # Proximity lasts the few steps of the approach and beyond: the true
-    # target scored F1 0.15 on pusher frames (the reward proposal's
-    # precision test, >= 0.5, then decides on the pair).
+    # The block is near the target at ~95% of the reward's changes and at
+    # 10-25x as many other frames (beside it without contact); under F1 a
+    # candidate near it at a quarter of the changes and few other frames
+    # beat the target. The reward proposal's precision test (>= 0.5) then
+    # decides on the pair.
+    change_weight=3.0,
     eps_f1=0.05,
     generations=40,
     window=64,
@@ -325,8 +339,9 @@ def vision_loss(
         ``(loss, f1)``, f32 scalars. F1 is pooled over all windows (one F1 of
         the concatenated c and e) and counts only times where a changepoint is
         detectable (0 < t < L-1, frames t-1..t+1 valid), so an eligible time
-        at a window edge is not an unavoidable miss. NaN positions give a NaN
-        loss.
+        at a window edge is not an unavoidable miss (with given changes:
+        every valid time, and F_beta of ``change_weight`` in place of F1).
+        NaN positions give a NaN loss.
     """
     traj = jnp.asarray(traj, jnp.float32)
     e = jnp.asarray(e)
@@ -352,7 +367,13 @@ def vision_loss(
             raise ValueError("changes are given, but DiscoveryConfig.changes is 'motion'")
         c2 = jax.vmap(lambda x, v: _changepoints(x, config, v))(t2, v2)
         det = jax.vmap(_detectable)(v2)
-    f1 = ia.f1_score(c2.reshape(-1), e2.reshape(-1), config.f1_tolerance, det.reshape(-1))
+    if config.changes == "given" and config.change_weight != 1.0:
+        pr = ia.f1_precision_recall(c2.reshape(-1), e2.reshape(-1), config.f1_tolerance, det.reshape(-1))
+        b2 = jnp.float32(config.change_weight) ** 2
+        den = b2 * pr.recall + pr.precision
+        f1 = jnp.where(den > 0, (1 + b2) * pr.precision * pr.recall / jnp.maximum(den, 1e-12), 0.0)
+    else:
+        f1 = ia.f1_score(c2.reshape(-1), e2.reshape(-1), config.f1_tolerance, det.reshape(-1))
     step = jnp.sqrt(jnp.sum((t2[:, 1:] - t2[:, :-1]) ** 2, axis=-1) + 1e-12)  # [B, L-1]
     sm = (v2[:, 1:] & v2[:, :-1]).astype(jnp.float32)
     n = jnp.maximum(sm.sum(), 1.0)

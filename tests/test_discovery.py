@@ -346,3 +346,18 @@ def test_given_changes_find_the_resting_partner_of_the_source():
         dc.discover(frames, src, dc.BALL_SEARCH, jax.random.PRNGKey(0), done=done, changes=changes, verbose=False)
     with pytest.raises(ValueError, match="changes"):
         dc.DiscoveryConfig(changes="reward")
+
+
+def test_given_changes_score_f_beta_weighing_the_changes_covered():
+    traj = jnp.zeros((10, 2), jnp.float32)
+    changes = jnp.zeros(10, bool).at[jnp.array([2, 7])].set(True)
+    e = jnp.zeros(10, bool).at[jnp.array([2, 3, 4])].set(True)
+    # P = 1/2 of the changes are near, R = 1/3 of the near times are changes.
+    _, f1 = _vl(traj, e, dataclasses.replace(dc.REWARD_PARTNER_SEARCH, change_weight=1.0), changes=changes)
+    _, f3 = _vl(traj, e, dataclasses.replace(dc.REWARD_PARTNER_SEARCH, change_weight=3.0), changes=changes)
+    assert float(f1) == pytest.approx(2 * (1 / 6) / (5 / 6))
+    assert float(f3) == pytest.approx(10 * (1 / 6) / (9 / 3 + 1 / 2))
+    with pytest.raises(ValueError, match="change_weight"):
+        dc.DiscoveryConfig(change_weight=0.0)
+    with pytest.raises(ValueError, match="given"):
+        _vl(traj, e, dc.REWARD_PARTNER_SEARCH)
