@@ -259,6 +259,7 @@ PUSHER_LOOP_QUICK = {
     "reward_evaluation.ppo.total_timesteps": 8192, "reward_evaluation.ppo.num_envs": 8,
     "reward_evaluation.ppo.num_steps": 32, "reward_evaluation.eval_envs": 4, "reward_evaluation.eval_steps": 300,
     "reward_threshold": 0.5,
+    "max_relearns": 0,
     "score_batch": 2,
     "score_envs": 4,
     "frame_budget": 80_000,
