@@ -784,9 +784,7 @@ def learn_option_set(
     failed = np.flatnonzero(~np.asarray(causal.passed))
     if config.retry_failed and failed.size:
         again = learn_option_set(
-            jax.random.fold_in(key, 1), env, env_params, hierarchy, source, target,
-            hypotheses.replace(means=hypotheses.means[failed], eps=hypotheses.eps[failed],
-                               counts=hypotheses.counts[failed]),
+            jax.random.fold_in(key, 1), env, env_params, hierarchy, source, target, hypotheses.take(failed),
             dataclasses.replace(config.scaled(failed.size / hypotheses.num), retry_failed=config.retry_failed - 1))
         put = lambda a, b: jnp.asarray(a).at[failed].set(jnp.asarray(b, jnp.asarray(a).dtype))
         params = jax.tree.map(put, params, again.trained.params)

@@ -266,8 +266,7 @@ def subset(options: OptionSet, keep: Any) -> OptionSet | None:
         return None
     if not isinstance(options.policy, OptionSetPolicy):
         raise TypeError(f"subset needs an OptionSetPolicy, got {type(options.policy).__name__}")
-    hyps = options.hypotheses
-    sub_h = hyps.replace(means=hyps.means[idx], eps=hyps.eps[idx], counts=hyps.counts[idx])
+    sub_h = options.hypotheses.take(idx)
     params = jax.tree.map(lambda p: p[idx], options.params)
     policy = OptionSetPolicy(num_options=int(idx.size), policy=options.policy.policy)
     return options.replace(hypotheses=sub_h, params=params, policy=policy)

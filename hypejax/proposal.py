@@ -65,6 +65,11 @@ class Hypotheses:
     def diag(self) -> dict[str, Any]:
         return dict(self.diagnostics)
 
+    def take(self, idx: Any) -> "Hypotheses":
+        """The hypotheses ``idx`` (int indices, in that order), the static
+        fields unchanged."""
+        return self.replace(means=self.means[idx], eps=self.eps[idx], counts=self.counts[idx])
+
 
 def make_hypotheses(means: Any, eps: Any, counts: Any | None = None) -> Hypotheses:
     """Hand-made hypotheses (tests, hand-specified options).
@@ -380,8 +385,7 @@ def drop_null(hyps: Hypotheses, null_tol: float) -> Hypotheses:
         return hyps
     diag = hyps.diag()
     diag["num_null_dropped"] = int(means.shape[0] - keep.size)
-    return hyps.replace(
-        means=hyps.means[keep], eps=hyps.eps[keep], counts=hyps.counts[keep],
+    return hyps.take(keep).replace(
         reason=hyps.reason if keep.size else f"only displacements below null_tol={null_tol} px were proposed",
         diagnostics=tuple(sorted(diag.items())),
     )

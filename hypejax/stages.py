@@ -299,13 +299,23 @@ def propose_reward(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopStat
     data = rollouts.concatenate(s.data)
     s = dataclasses.replace(s, reward_data=len(s.data))
     newest = s.objects[-1]
-    a = pe.positions(newest.perception, data.obs)
+    # Each object located once (from pixels a CNN pass over all of D): the
+    # partner search masks the learned objects, and their positions are
+    # those the proposal reads.
+    tracks: dict[str, np.ndarray] = {}
+
+    def track(name: str, p: pe.Perception) -> np.ndarray:
+        if name not in tracks:
+            tracks[name] = pe.positions(p, data.obs)
+        return tracks[name]
+
+    a = track(newest.name, newest.perception)
     partners = _reward_partners(ctx, s)
     if cfg.perception == "pixels" and cfg.discovery_reward is not None:
-        partners += _search_reward_partner(ctx, s, data, key, out)
+        partners += _search_reward_partner(ctx, s, data, key, out, track)
     best = None
     for name, p in partners:
-        h = prop.propose_reward(a, pe.positions(p, data.obs), data.reward, cfg.reward_proposal, data.done)
+        h = prop.propose_reward(a, track(name, p), data.reward, cfg.reward_proposal, data.done)
         diag = dict(h.diagnostics)
         out.log("reward_proposal", source=newest.name, target=name, num=h.num,
                 means=_rounded(h.means, 3), reason=h.reason, diagnostics=diag)
@@ -321,12 +331,13 @@ def propose_reward(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopStat
     return dataclasses.replace(s, candidate=Candidate("reward", newest.name, "reward", float(f1), p, name, h)), out
 
 
-def _search_reward_partner(ctx: Context, s: LoopState, data: Any, key: jax.Array,
-                           out: Events) -> list[tuple[str, pe.Perception]]:
+def _search_reward_partner(ctx: Context, s: LoopState, data: Any, key: jax.Array, out: Events,
+                           track: Callable[[str, pe.Perception], np.ndarray]) -> list[tuple[str, pe.Perception]]:
     """Pixels: the CMA-ES search for an object whose proximity to the newest
     object coincides with the extrinsic reward's changepoints (the learned
-    objects masked); ``[(name, perception)]`` when Eq. (4)'s test passes, else
-    []. The object is a partner of the reward object only: no level controls it."""
+    objects masked, located by ``track(name, perception)``); ``[(name,
+    perception)]`` when Eq. (4)'s test passes, else []. The object is a
+    partner of the reward object only: no level controls it."""
     cfg, t0 = ctx.config, time.perf_counter()
     changes = prop.reward_changepoints(np.asarray(data.reward, np.float64), np.asarray(data.done))
     name = f"obj{len(s.objects) + 1}"
@@ -336,7 +347,7 @@ def _search_reward_partner(ctx: Context, s: LoopState, data: Any, key: jax.Array
         return []
     dconf = dataclasses.replace(cfg.discovery_reward, eps_prox=cfg.reward_proposal.eps_prox)
     masked = tuple(o.perception for o in s.objects)
-    pos = [pe.positions(p, data.obs) for p in masked]
+    pos = [track(o.name, o.perception) for o in s.objects]
     res, p = disc.discover_masked(data.obs, jnp.asarray(pos[-1]), dconf, key, masked, done=jnp.asarray(data.done),
                                   mask_size=cfg.mask_size, masked_positions=pos, changes=changes)
     found, f1 = bool(res.found), float(res.f1)

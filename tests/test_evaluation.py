@@ -165,9 +165,9 @@ def test_retry_failed_relearns_exactly_the_failed_heads(pusher, tiny_result):
     res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
                               pe.state_slice(0), GRIPPER, cfg)
     # The failed hypotheses alone, on their share of the budget, with the retry's key.
-    sub = GRIPPER.replace(means=GRIPPER.means[failed], eps=GRIPPER.eps[failed], counts=GRIPPER.counts[failed])
     alone = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 1), env, params, H.hierarchy(5),
-                                pe.primitive_actions(), pe.state_slice(0), sub, TINY.scaled(failed.size / 3))
+                                pe.primitive_actions(), pe.state_slice(0), GRIPPER.take(failed),
+                                TINY.scaled(failed.size / 3))
     ok = np.setdiff1d(np.arange(3), failed)
     for a, b, c in zip(jax.tree.leaves(res.trained.params), jax.tree.leaves(tiny_result.trained.params),
                        jax.tree.leaves(alone.trained.params)):
