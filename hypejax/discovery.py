@@ -534,9 +534,10 @@ def _make_full_loss(config: DiscoveryConfig, abstract: bool):
 
 @partial(jax.jit, static_argnums=(2, 3))
 def prepare_search(frames, source, ecfg, abstract):
-    """Preprocessed frames, eligible times of an abstract source, source trajectory."""
-    T = frames.shape[0]
-    x = ex.preprocess(frames, ecfg)
+    """Preprocessed frames (None when ``frames`` is None: the caller has
+    them), eligible times of an abstract source, source trajectory."""
+    T = source.shape[0]
+    x = ex.preprocess(frames, ecfg) if frames is not None else None
     if abstract:
         return x, ia.action_eligible(source), jnp.zeros((T, 2), jnp.float32)
     return x, jnp.zeros((T,), bool), source.astype(jnp.float32)
@@ -628,7 +629,11 @@ def discover(
         raise TypeError(f"config must be a DiscoveryConfig, got {type(config).__name__}")
     if key is None:
         raise ValueError("discover needs an explicit PRNG key")
-    frames = ex.check_frames(frames)
+    # A long recording stays where it is (numpy or JAX): only masked and
+    # pooled chunks of it are copied.
+    if not (hasattr(frames, "shape") and hasattr(frames, "dtype")):
+        frames = np.asarray(frames)
+    ex._check_frames_like(frames)
     check_frame_values(frames, config.extractor.input_scale)
     T = frames.shape[0]
     source = _check_source(source, T)
@@ -644,11 +649,13 @@ def discover(
             "collect more frames or lower DiscoveryConfig.window"
         )
 
+    ecfg = config.extractor
     if mask_positions is not None:
         bg = ex.background_frame(frames) if isinstance(background, str) and background == "median" else background
-        frames = ex.mask_objects(frames, mask_positions, mask_size, bg)
-    ecfg = config.extractor
-    x, e_all, src = prepare_search(frames, source, ecfg, abstract)
+        x = ex.preprocess_masked(frames, mask_positions, mask_size, bg, ecfg)
+        _, e_all, src = prepare_search(None, source, ecfg, abstract)
+    else:
+        x, e_all, src = prepare_search(jnp.asarray(frames), source, ecfg, abstract)
     valid = jnp.asarray(_valid_mask(done_np))
     given = config.changes == "given"
     if given:
@@ -839,7 +846,8 @@ def discover_masked(
     ``masked_positions``: their positions on ``frames`` (f32[T, 2] each) when
     the caller has them already, else located here; ``changes`` as in
     :func:`discover`."""
-    frames = jnp.asarray(frames)
+    if not (hasattr(frames, "shape") and hasattr(frames, "dtype")):
+        frames = np.asarray(frames)
     bg = ex.background_frame(frames)
     if masked_positions is None:
         masked_positions = [pe.positions(p, frames) for p in masked]

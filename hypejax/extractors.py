@@ -42,6 +42,7 @@ vector CMA-ES searches over.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -67,6 +68,7 @@ __all__ = [
     "apply_preprocessed",
     "mask_objects",
     "background_frame",
+    "preprocess_masked",
     "READOUTS",
 ]
 
@@ -412,15 +414,69 @@ def apply_extractor(
 
 
 # ------------------------------------------------------------------ masking
-def background_frame(frames: jax.Array) -> jax.Array:
+def background_frame(frames: jax.Array, rows_per_chunk: int = 8) -> jax.Array:
     """Per-pixel temporal median of ``frames`` [T, H, W] -> [H, W] (same dtype).
 
     The static part of the scene (walls, most blocks) estimated from pixels
-    only; :func:`mask_objects` paints learned objects over with it.
+    only; :func:`mask_objects` paints learned objects over with it. Computed
+    ``rows_per_chunk`` image rows at a time, so that a long recording (e.g.
+    200k frames, 5.6 GB as float32) is not copied whole for the sort.
     """
-    frames = check_frames(frames)
-    med = jnp.median(frames.astype(jnp.float32), axis=0)
-    return med.astype(frames.dtype) if jnp.issubdtype(frames.dtype, jnp.integer) else med
+    _check_frames_like(frames)
+    dtype = jnp.dtype(frames.dtype)
+    H = frames.shape[1]
+    med = jnp.concatenate([_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk]))
+                           for r in range(0, H, rows_per_chunk)], axis=0)
+    return med.astype(dtype) if jnp.issubdtype(dtype, jnp.integer) else med
+
+
+@jax.jit
+def _median_rows(frames: jax.Array) -> jax.Array:
+    return jnp.median(frames.astype(jnp.float32), axis=0)
+
+
+def _check_frames_like(frames: Any, name: str = "frames") -> None:
+    """:func:`check_frames` on a numpy or JAX array without copying it."""
+    if not hasattr(frames, "shape") or not hasattr(frames, "dtype"):
+        check_frames(frames, name)
+        return
+    if len(frames.shape) != 3:
+        raise ValueError(f"{name} must have shape [T, H, W] (one channel), got {tuple(frames.shape)}")
+    if frames.shape[0] == 0:
+        raise ValueError(f"{name} is empty (T = 0)")
+    if not (jnp.issubdtype(frames.dtype, jnp.integer) or jnp.issubdtype(frames.dtype, jnp.floating)):
+        raise TypeError(f"{name} must be integer or float, got dtype {frames.dtype}")
+
+
+def preprocess_masked(
+    frames: Any,
+    positions: Any,
+    size: tuple[int, int] | int,
+    background: Any,
+    config: ExtractorConfig = ExtractorConfig(),
+    chunk: int = 4096,
+) -> jax.Array:
+    """``preprocess(mask_objects(frames, positions, size, background), config)``
+    in jitted chunks of ``chunk`` frames: f32[T, H // pool, W // pool]. The
+    masked frames never exist at full size, so a long recording (numpy or
+    JAX, [T, H, W]) costs its pooled size only; ``positions`` f32[T, M, 2]."""
+    _check_frames_like(frames)
+    T = frames.shape[0]
+    pos = np.asarray(positions, np.float32)
+    if pos.ndim == 2:
+        pos = pos[:, None, :]
+    if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
+        raise ValueError(f"positions must have shape [T={T}, M, 2], got {pos.shape}")
+    bg = jnp.asarray(background)
+    size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
+    return jnp.concatenate([_preprocess_masked_jit(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]),
+                                                   size, bg, config)
+                            for t in range(0, T, chunk)], axis=0)
+
+
+@partial(jax.jit, static_argnames=("size", "config"))
+def _preprocess_masked_jit(frames, positions, size, background, config):
+    return preprocess(mask_objects(frames, positions, size, background), config)
 
 
 def mask_objects(

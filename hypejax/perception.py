@@ -163,12 +163,21 @@ def positions(perception: Perception, obs: Any, chunk: int = 256) -> np.ndarray:
         return np.asarray(np.asarray(obs)[:, perception.start:perception.start + 2], np.float32)
     if perception.kind != "extractor":
         raise ValueError(f"positions() needs a state or extractor perception, got kind {perception.kind!r}")
-    obs = jnp.asarray(obs)
+    if not (hasattr(obs, "shape") and hasattr(obs, "dtype")):
+        obs = np.asarray(obs)
     T = obs.shape[0]
-    pad = (-T) % chunk
-    x = jnp.concatenate([obs, jnp.repeat(obs[-1:], pad, axis=0)]) if pad else obs
-    x = x.reshape((-1, chunk) + obs.shape[1:])
-    return np.asarray(_positions_jit(perception, x).reshape(-1, 2)[:T], np.float32)
+    # A long recording is copied to the device a block at a time.
+    block = chunk * 64
+    out = []
+    for t in range(0, T, block):
+        xb = jnp.asarray(obs[t:t + block])
+        n = xb.shape[0]
+        pad = (-n) % chunk
+        if pad:
+            xb = jnp.concatenate([xb, jnp.repeat(xb[-1:], pad, axis=0)])
+        out.append(np.asarray(_positions_jit(perception, xb.reshape((-1, chunk) + xb.shape[1:])).reshape(-1, 2)[:n],
+                              np.float32))
+    return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
 
 @jax.jit

@@ -78,8 +78,11 @@ class Domain:
 BREAKOUT = Domain(eps_prox=disc.BALL_SEARCH.eps_prox, eps_prox_state=8.0, hold_mean=9.0, mask_size=(3, 9),
                   null_tol=0.0)
 # The block stops when the gripper stops pushing: that changepoint into rest
-# is no hypothesis (1 px: pushes move it 3 px/step).
-PUSHER = Domain(eps_prox=8.0, eps_prox_state=10.0, hold_mean=3.0, mask_size=(6, 11), null_tol=1.0)
+# is no hypothesis (1 px: pushes move it 3 px/step). The mask covers the 8x8
+# gripper with a pixel of tracking error each side (a box of s px spans
+# (s - 1) / 2 + 0.25 px either side of the centre): rims left visible move
+# with the gripper and a search finds them as a "new" object.
+PUSHER = Domain(eps_prox=8.0, eps_prox_state=10.0, hold_mean=3.0, mask_size=(11, 11), null_tol=1.0)
 
 
 # ------------------------------------------------------------ option learners
@@ -224,6 +227,7 @@ PUSHER_LOOP = HyPEConfig(
     discovery_object=dataclasses.replace(disc.BALL_SEARCH, generations=60),
     eps_f1_state=(0.3, 0.02),
     eps_prox=PUSHER.eps_prox,
+    mask_size=PUSHER.mask_size,
     # Level 2 (the block): a push that starts mid-step moves the block 1-2 px;
     # a 1.5 px tolerance lets those count towards B_k too.
     proposal=(prop.ProposalConfig(min_count=15), prop.ProposalConfig(min_count=15, eps_floor=1.5)),

@@ -41,7 +41,7 @@ from hypejax import rollouts
 
 __all__ = ["LoopState", "LearnedObject", "Candidate", "Level", "Context", "Events", "Stage", "random_data",
            "record_data", "discover", "propose", "propose_reward", "evaluate", "finish", "reward_lower_bound",
-           "reward_upper_bound"]
+           "reward_upper_bound", "remnant_fraction"]
 
 
 @checkpoint.register
@@ -210,11 +210,14 @@ def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     out.curve("discovery", **res.get("curves", {}))
     out.log("discovery", source=src_name, masked=[o.name for o in s.objects], f1=f1, eps_f1=eps, found=found,
             target=name, wall_s=round(time.perf_counter() - t0, 2), **res["extra"])
+    remnant = res["extra"].get("remnant_of")
     out.say(f"discovery from {src_name}: F1 {f1:.3f} vs eps_F1 {eps:.3f} -> "
-            + (f"new object {name}" if found else "no new object (Eq. 4)"))
+            + (f"new object {name}" if found else
+               f"it tracks {remnant} (inside its mask), no new object" if remnant else "no new object (Eq. 4)"))
     if found:
         return dataclasses.replace(s, candidate=Candidate("object", src_name, name, f1, res["perception"])), out
-    out.log("abandon", source=src_name, why=f"F1 {f1:.3f} <= eps_F1 {eps:.3f} (Eq. 4)")
+    out.log("abandon", source=src_name,
+            why=f"the extractor tracks {remnant}, inside its mask" if remnant else f"F1 {f1:.3f} <= eps_F1 {eps:.3f} (Eq. 4)")
     return _next_source(ctx, s, out, "discovery failed")
 
 
@@ -244,9 +247,30 @@ def _discover_pixels(cfg, s, src_p, data, key) -> dict:
     source = jnp.asarray(data.actions) if src_p.abstract else jnp.asarray(pos[s.source - 1])
     res, p = disc.discover_masked(data.obs, source, dconf, key, masked, done=jnp.asarray(data.done),
                                   mask_size=cfg.mask_size, masked_positions=pos)
-    return {"found": bool(res.found), "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": f"obj{len(s.objects) + 1}",
-            "perception": p, "extra": {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)},
+    found, extra = bool(res.found), {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}
+    if found and masked:
+        # A mask smaller than its object leaves rims of it in the frame, and
+        # those move as the object does: an extractor that stays inside a
+        # learned object's mask box is that object again, not a new one.
+        inside = remnant_fraction(pe.positions(p, data.obs), pos, cfg.mask_size, rollouts.valid_steps(data.done))
+        extra["inside_mask"] = {o.name: round(float(f), 4) for o, f in zip(s.objects, inside)}
+        if inside.max() > 0.5:
+            found = False
+            extra["remnant_of"] = s.objects[int(np.argmax(inside))].name
+    return {"found": found, "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": f"obj{len(s.objects) + 1}",
+            "perception": p, "extra": extra,
             "curves": {"best_loss": res.best_loss, "best_f1": res.best_f1, "mean_loss": res.mean_loss}}
+
+
+def remnant_fraction(tar: np.ndarray, masked: list[np.ndarray], mask_size: tuple, valid: np.ndarray) -> np.ndarray:
+    """float[M]: the fraction of valid frames in which ``tar`` [T, 2] lies
+    inside the mask box (``mask_size`` (h, w) px, 1 px of tracking slack each
+    side) of each of the M learned objects' positions ``masked`` [T, 2]."""
+    tar, valid = np.asarray(tar, np.float64), np.asarray(valid, bool)
+    half = np.asarray(mask_size, np.float64) / 2.0 + 1.0
+    n = max(int(valid.sum()), 1)
+    return np.asarray([float((np.all(np.abs(tar - np.asarray(m, np.float64)) <= half, axis=1) & valid).sum()) / n
+                       for m in masked])
 
 
 def _state_slices(s: LoopState) -> list[int]:

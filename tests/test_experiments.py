@@ -236,6 +236,28 @@ def test_full_pusher_loop_learns_gripper_block_and_reward_options(tmp_path):
     assert res["score"] >= 0.5, res["score"]
 
 
+@pytest.mark.slow
+def test_full_pusher_loop_from_pixels_reaches_the_reward_level(tmp_path):
+    """Issue 14: the full pusher loop from 84x84 frames, seed 0. The gripper
+    is found from the actions and the block from the gripper (graded against
+    ground truth by this test only); the gripper's rims, left visible by a
+    mask too small, are not taken for a new object; the target, which never
+    moves, is found by the reward-partner search; and the reward option over
+    the block options succeeds far more often than random block options
+    (13%). About 45 minutes on 2 cores (RESULTS.md)."""
+    res = pusher.main(["--perception", "pixels", "--out", str(tmp_path / "px"), "--seed", "0", "--quiet",
+                       "--test-games", "64"])
+    assert [(l["source"], l["kind"]) for l in res["levels"]] == [
+        ("actions", "object"), ("obj1", "object"), ("obj2", "reward")], res["levels"]
+    graded = {g["object"]: g for g in res["grading"]}
+    assert (graded["obj1"]["matches"], graded["obj2"]["matches"]) == ("gripper", "block"), res["grading"]
+    assert min(graded["obj1"]["within_2px"], graded["obj2"]["within_2px"]) >= 0.9, res["grading"]
+    partner = res["levels"][-1]["target"]
+    assert graded[partner]["matches"] == "target" and graded[partner]["within_2px"] >= 0.8, res["grading"]
+    assert res["finished"], res["reason"]
+    assert res["score"] >= 0.5, res["score"]
+
+
 def test_seeds_runs_each_seed_and_writes_one_aggregate_table(tmp_path):
     out = tmp_path / "many"
     agg = pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--max-stages", "1", "--test-games", "2",

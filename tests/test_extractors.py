@@ -201,6 +201,37 @@ def test_background_frame_is_temporal_median():
     assert bg[50, 50] == 0 and bg[5, 0] == 76
 
 
+def test_chunked_masking_and_median_equal_the_whole_array_ones():
+    # Long recordings are masked, pooled and medianed in chunks so that they
+    # are never copied whole; the chunks change nothing, for numpy and JAX,
+    # uint8 and float frames.
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (37, 84, 84)).astype(np.uint8)
+    pos = rng.uniform(0, 84, (37, 2, 2)).astype(np.float32)
+    for f in (frames, frames.astype(np.float32) / 255.0, jnp.asarray(frames)):
+        bg = ex.background_frame(f, rows_per_chunk=5)
+        np.testing.assert_array_equal(np.asarray(bg), np.asarray(jnp.median(jnp.asarray(f, jnp.float32), axis=0)
+                                                                .astype(jnp.asarray(f).dtype)))
+        whole = ex.preprocess(ex.mask_objects(jnp.asarray(f), jnp.asarray(pos), (6, 11), bg))
+        np.testing.assert_array_equal(np.asarray(ex.preprocess_masked(f, pos, (6, 11), bg, chunk=8)), np.asarray(whole))
+    with pytest.raises(ValueError, match="positions"):
+        ex.preprocess_masked(frames, pos[:5], (6, 11), 0.0)
+
+
+def test_positions_of_a_long_recording_equal_one_frame_at_a_time():
+    from hypejax import perception as pe
+
+    config = ex.ExtractorConfig()
+    p = pe.from_extractor(ex.init_extractor(jax.random.PRNGKey(1), config), config)
+    frames = np.random.default_rng(1).integers(0, 256, (300, 84, 84)).astype(np.uint8)
+    one = np.stack([np.asarray(pe.locate(p, jnp.asarray(f), jnp.int32(0))) for f in frames[:20]])
+    # chunk 4: blocks of 256 frames, the last one padded.
+    many = pe.positions(p, frames, chunk=4)
+    assert many.shape == (300, 2)
+    np.testing.assert_allclose(many[:20], one, atol=1e-5)
+    np.testing.assert_allclose(many, pe.positions(p, jnp.asarray(frames)), atol=1e-5)
+
+
 def test_bad_input():
     config = ex.ExtractorConfig()
     params = ex.init_extractor(jax.random.PRNGKey(0), config)

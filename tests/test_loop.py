@@ -413,6 +413,57 @@ def test_from_pixels_the_reward_partner_is_searched_and_becomes_the_reward_targe
         tiny_pusher(discovery_reward=disc.BALL_SEARCH)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Shifted:
+    """``base`` moved by ``offset`` px: an extractor locked onto a rim of an object."""
+
+    base: _IntensityCentroid
+    offset: tuple
+
+    def __call__(self, params, obs):
+        return self.base(params, obs) + jnp.asarray(self.offset, jnp.float32)
+
+
+def test_from_pixels_an_extractor_inside_a_learned_objects_mask_is_no_new_object(monkeypatch):
+    # A mask smaller than its object leaves rims that move as the object does,
+    # so a search from the actions can lock onto the gripper again. The stage
+    # rejects an extractor that stays inside a learned object's mask box and
+    # keeps one that tracks another object.
+    from types import SimpleNamespace
+
+    env, params = envs.make("Pusher-pixels")
+    cfg = tiny_pusher(env_name="Pusher-pixels", perception="pixels", mask_size=(6, 11))
+    ctx = stages.Context(env, params, cfg)
+    h = hierarchy.hierarchy(env.num_actions)
+    d = rollouts.scan(env, params, jax.random.key(0), 300, rollouts.RandomHolds(3.0), h)
+    grip = _IntensityCentroid(1.0 / 3.0)
+    state = stages.LoopState(hierarchy=h, data=(d,),
+                             objects=(stages.LearnedObject("obj1", "actions", 1, 0.9, pe.learned(grip, None)),))
+    found = lambda fn: (lambda *a, **k: (SimpleNamespace(found=True, f1=0.8, loss=-0.8, best_loss=np.zeros(3),
+                                                         best_f1=np.zeros(3), mean_loss=np.zeros(3)),
+                                         pe.learned(fn, None)))
+    monkeypatch.setattr(disc, "discover_masked", found(_Shifted(grip, (2.5, 0.0))))
+    s2, events = stages.discover(ctx, state, jax.random.key(1))
+    log = [f for e, f in events if e == "discovery"][0]
+    assert not log["found"] and log["remnant_of"] == "obj1" and log["inside_mask"]["obj1"] > 0.9
+    assert s2.candidate is None and s2.source == 1
+    monkeypatch.setattr(disc, "discover_masked", found(_IntensityCentroid(2.0 / 3.0)))
+    s3, events = stages.discover(ctx, state, jax.random.key(1))
+    assert s3.candidate is not None and s3.candidate.name == "obj2"
+    assert [f for e, f in events if e == "discovery"][0]["inside_mask"]["obj1"] < 0.5
+
+
+def test_remnant_fraction():
+    t = np.zeros((4, 2))
+    masked = [t + [3.0, 6.0], t + [5.0, 0.0], t]
+    valid = np.array([True, True, True, False])
+    # Half-sizes 3+1 rows and 5.5+1 cols: the first two boxes hold t, the third is t.
+    np.testing.assert_allclose(stages.remnant_fraction(t, masked, (6, 11), valid), [1.0, 0.0, 1.0])
+    moving = t.copy()
+    moving[1] = [40.0, 40.0]
+    np.testing.assert_allclose(stages.remnant_fraction(moving, [t], (6, 11), valid), [2 / 3])
+
+
 def test_reward_evaluation_is_validated():
     with pytest.raises(ValueError, match="extrinsic"):
         tiny_pusher(reward_evaluation=tiny_pusher().evaluation[0])

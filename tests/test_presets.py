@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 import pytest
 
 from hypejax import loop, presets
@@ -51,4 +55,22 @@ def test_presets_per_domain_and_perception():
     assert presets.BREAKOUT_LOOP.mask_size == presets.BREAKOUT.mask_size
     assert presets.BREAKOUT_LOOP.evaluation[1].option_env.eps_prox == presets.BREAKOUT.eps_prox
     assert presets.PUSHER_LOOP.null_tol == presets.PUSHER.null_tol
+    assert presets.PUSHER_LOOP.mask_size == presets.PUSHER.mask_size
     assert dataclasses.is_dataclass(presets.BREAKOUT) and hash(presets.BREAKOUT_LOOP)
+
+
+def test_the_pusher_mask_hides_the_gripper_with_a_pixel_of_tracking_error():
+    # A rim of the gripper left by its mask moves with it, and discovery finds
+    # it as a new object; the block and the target stay visible beside it.
+    import envs
+    from hypejax import extractors as ex
+
+    env, params = envs.make("Pusher-pixels")
+    _, state = env.reset(jax.random.key(0), params)
+    frame = env.render(state, params)
+    g = np.asarray(state.gripper, np.float32)
+    for dr in (-1.0, 0.0, 1.0):
+        for dc in (-1.0, 0.0, 1.0):
+            m = ex.mask_objects(frame[None], jnp.asarray([[g + [dr, dc]]]), presets.PUSHER.mask_size)[0]
+            assert not np.any(np.isclose(np.asarray(m), 1.0 / 3.0)), (dr, dc)
+            assert np.isclose(np.asarray(m), 2.0 / 3.0).sum() == np.isclose(np.asarray(frame), 2.0 / 3.0).sum()
