@@ -631,9 +631,7 @@ def discover(
         raise ValueError("discover needs an explicit PRNG key")
     # A long recording stays where it is (numpy or JAX): only masked and
     # pooled chunks of it are copied.
-    if not (hasattr(frames, "shape") and hasattr(frames, "dtype")):
-        frames = np.asarray(frames)
-    ex._check_frames_like(frames)
+    frames = ex.frames_view(frames)
     check_frame_values(frames, config.extractor.input_scale)
     T = frames.shape[0]
     source = _check_source(source, T)
@@ -846,8 +844,7 @@ def discover_masked(
     ``masked_positions``: their positions on ``frames`` (f32[T, 2] each) when
     the caller has them already, else located here; ``changes`` as in
     :func:`discover`."""
-    if not (hasattr(frames, "shape") and hasattr(frames, "dtype")):
-        frames = np.asarray(frames)
+    frames = ex.frames_view(frames)
     bg = ex.background_frame(frames)
     if masked_positions is None:
         masked_positions = [pe.positions(p, frames) for p in masked]

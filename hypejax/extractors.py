@@ -69,6 +69,7 @@ __all__ = [
     "mask_objects",
     "background_frame",
     "preprocess_masked",
+    "frames_view",
     "READOUTS",
 ]
 
@@ -422,7 +423,7 @@ def background_frame(frames: jax.Array, rows_per_chunk: int = 8) -> jax.Array:
     ``rows_per_chunk`` image rows at a time, so that a long recording (e.g.
     200k frames, 5.6 GB as float32) is not copied whole for the sort.
     """
-    _check_frames_like(frames)
+    frames = frames_view(frames)
     dtype = jnp.dtype(frames.dtype)
     H = frames.shape[1]
     med = jnp.concatenate([_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk]))
@@ -435,17 +436,19 @@ def _median_rows(frames: jax.Array) -> jax.Array:
     return jnp.median(frames.astype(jnp.float32), axis=0)
 
 
-def _check_frames_like(frames: Any, name: str = "frames") -> None:
-    """:func:`check_frames` on a numpy or JAX array without copying it."""
-    if not hasattr(frames, "shape") or not hasattr(frames, "dtype"):
-        check_frames(frames, name)
-        return
+def frames_view(frames: Any, name: str = "frames") -> Any:
+    """``frames`` [T, H, W] checked as :func:`check_frames` does, but a numpy
+    or JAX array is returned as it is, not copied (a long recording is then
+    copied a chunk at a time by its consumer); anything else becomes numpy."""
+    if not (hasattr(frames, "shape") and hasattr(frames, "dtype")):
+        frames = np.asarray(frames)
     if len(frames.shape) != 3:
         raise ValueError(f"{name} must have shape [T, H, W] (one channel), got {tuple(frames.shape)}")
     if frames.shape[0] == 0:
         raise ValueError(f"{name} is empty (T = 0)")
     if not (jnp.issubdtype(frames.dtype, jnp.integer) or jnp.issubdtype(frames.dtype, jnp.floating)):
         raise TypeError(f"{name} must be integer or float, got dtype {frames.dtype}")
+    return frames
 
 
 def preprocess_masked(
@@ -460,7 +463,7 @@ def preprocess_masked(
     in jitted chunks of ``chunk`` frames: f32[T, H // pool, W // pool]. The
     masked frames never exist at full size, so a long recording (numpy or
     JAX, [T, H, W]) costs its pooled size only; ``positions`` f32[T, M, 2]."""
-    _check_frames_like(frames)
+    frames = frames_view(frames)
     T = frames.shape[0]
     pos = np.asarray(positions, np.float32)
     if pos.ndim == 2:
