@@ -170,12 +170,13 @@ def grade_extractors(env_name: str, env_overrides: tuple, result: loop.HyPEResul
     Returns per object: the true object it matches, median error (px) and the
     fraction of frames within 2 px.
     """
-    if not any(o["perception"].kind != "state" for o in result.objects):
+    seen = result.objects + result.partners
+    if not any(o["perception"].kind != "state" for o in seen):
         return []
     env, params = envs.make(env_name, **dict(env_overrides))
     ds = hdata.collect_random(env, params, key, num_frames)
     rows = []
-    for o in result.objects:
+    for o in seen:
         p = o["perception"]
         if p.kind == "state":
             continue
@@ -252,7 +253,7 @@ def plot_curve(result: loop.HyPEResult, path: Path, title: str, ylabel: str, con
         top = 1e-6
         if test_score is not None and np.isfinite(test_score):
             handles += ax2.plot([max(result.frames, 1)], [test_score], "*", ms=14, color="#D55E00",
-                                label=f"{test_label}: {test_score:.1f}")
+                                label=f"{test_label}: {test_score:.3g}")
             top = max(top, test_score)
         markers = "XPDvs^<>"
         for i, r in enumerate(refs):
@@ -295,6 +296,14 @@ def references_for(env_key: str, baselines: Path | None) -> list[dict]:
     return refs
 
 
+def _legend(o: dict, result: loop.HyPEResult) -> str:
+    """An object's name and what it was found from (a reward partner: the
+    object its reward level brings there)."""
+    if any(o is q for q in result.partners):
+        return f"{o['name']} (reward: {o['source']} near it)"
+    return f"{o['name']} (from {o['source']})"
+
+
 def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, tracked: list, path: Path,
                           num: int = 4) -> None:
     """The discovered objects (``tracked``: per object its positions f32[T, 2]
@@ -308,7 +317,7 @@ def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, track
 
     every = max(1, len(roll.rendered) // num)
     frames, obs = roll.rendered[::every][:num], roll.obs[::every][:num]
-    objects = result.objects
+    objects = result.objects + result.partners
     learned = [o for o in objects if o["perception"].kind == "extractor"]
     rows = 2 if learned else 1
     cols = max(len(frames), len(learned), 1)
@@ -321,7 +330,7 @@ def write_objects_picture(roll: rollouts.Dataset, result: loop.HyPEResult, track
             continue
         ax.imshow(viz.to_uint8_frames(frames[j:j + 1])[0])
         for o, p, c in zip(objects, pts, colours):
-            ax.plot(p[j, 1], p[j, 0], "+", ms=12, mew=2, color=c, label=f"{o['name']} (from {o['source']})")
+            ax.plot(p[j, 1], p[j, 0], "+", ms=12, mew=2, color=c, label=_legend(o, result))
         ax.set_title(f"frame {j * every}", fontsize=8)
     handles, labels = axes[0][0].get_legend_handles_labels()
     for j, ax in enumerate(axes[1] if rows == 2 else []):
@@ -416,7 +425,7 @@ def run_experiment(args, env_key: str, method: str, config: loop.HyPEConfig, sco
         test_score = float(rollouts.score_options(env, env_params, k_test, h, test_games, test_steps, random_policy=True)[0])
     roll = rollouts.play(env, env_params, k_gif, h, opt, 200 if args.quick else 600, greedy=config.score_greedy)
     # The tracked objects marked on every frame (colours as in objects.png).
-    tracked = [perception.positions(o["perception"], roll.obs) for o in result.objects]
+    tracked = [perception.positions(o["perception"], roll.obs) for o in result.objects + result.partners]
     shown = viz.overlay_points(roll.rendered, np.stack(tracked, axis=1)) if tracked else roll.rendered
     if h.depth:
         # Top-left, one row per level from the top: the option each level holds.

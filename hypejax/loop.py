@@ -262,8 +262,10 @@ class HyPEResult:
 
     hierarchy: the learned :class:`hypejax.hierarchy.Hierarchy`; objects: per
     learned object a dict ``name``, ``source``, ``level``, ``f1``,
-    ``perception``; levels: per level ``name``, ``source``, ``target``,
-    ``kind`` ("object" or "reward"); log: the decisions (as in
+    ``perception``; partners: the same for the objects reward levels bring
+    their source to (``level`` the reward level's, ``f1`` the reward
+    proposal's; the pusher's target), which no level controls; levels: per
+    level ``name``, ``source``, ``target``, ``kind`` ("object" or "reward"); log: the decisions (as in
     ``metrics.jsonl``); frames: all env frames any stage used, ``ledger`` per
     stage name; stages: ``{"name", "frames", "wall_s"}`` each; curve: ``[frames,
     best extrinsic score]`` after each scoring, ``score`` the last; finished:
@@ -285,15 +287,19 @@ class HyPEResult:
     reason: str
     data: Any
     levels: list = dataclasses.field(default_factory=list)
+    partners: list = dataclasses.field(default_factory=list)
     state: LoopState | None = None
 
 
 def result_of(state: LoopState, log: list) -> HyPEResult:
     """The :class:`HyPEResult` of a loop state and its log."""
+    def rows(objs: tuple) -> list[dict]:
+        return [{"name": o.name, "source": o.source, "level": o.level, "f1": o.f1, "perception": o.perception}
+                for o in objs]
+
     return HyPEResult(
         hierarchy=state.hierarchy,
-        objects=[{"name": o.name, "source": o.source, "level": o.level, "f1": o.f1, "perception": o.perception}
-                 for o in state.objects],
+        objects=rows(state.objects), partners=rows(state.partners),
         log=list(log), frames=state.frames, ledger=dict(state.ledger), stages=[dict(x) for x in state.stages],
         curve=[list(c) for c in state.curve], score=float(state.curve[-1][1]) if state.curve else float("nan"),
         finished=state.finished, success=state.success, reason=state.reason,

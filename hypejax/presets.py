@@ -126,18 +126,20 @@ PUSHER_GRIPPER_OPTIONS = EvaluationConfig(
     eps_causal=0.1, eval_envs=8, eval_steps=200, name="gripper",
 )
 # Block options: rel_scale 10 px makes the gripper-block offset, which decides
-# where to go, O(1) for the policy. 800k steps: at 400k a head may never see
-# its first push. gamma 0.95: options that push at once compose better under a
-# chooser of block options. An MLP, not Eq. (7)'s mean embedding: the pooled
-# embedding cannot tell the offset row from the position rows when the
-# gripper is next to the block, the moment a push is decided. Gripper (8 px)
-# and block (6 px) centres are 7 px apart when they touch, and the gripper
-# moves 3 px within the step that pushes: eps_prox 10. A head that fails
-# Eq. (8) is learned once more on its own 200k steps: in 1 run of 10 one push
-# direction never took off, and without it no chooser reaches the target.
+# where to go, O(1) for the policy. 400k steps, and a head that fails Eq. (8)
+# is learned once more on its own 100k: at 400k a head may never see its first
+# push, and without that direction no chooser reaches the target. Twice the
+# budget for every head instead costs 400k more frames, and the reward
+# options learned over those heads were no better.
+# gamma 0.95: options that push at once compose better under a chooser of
+# block options. An MLP, not Eq. (7)'s mean embedding: the pooled embedding
+# cannot tell the offset row from the position rows when the gripper is next
+# to the block, the moment a push is decided. Gripper (8 px) and block (6 px)
+# centres are 7 px apart when they touch, and the gripper moves 3 px within
+# the step that pushes: eps_prox 10.
 PUSHER_BLOCK_OPTIONS = EvaluationConfig(
     learner="ppo",
-    ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=800_000, lr=1e-3, ent_coef=0.01, gamma=0.95),
+    ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=400_000, lr=1e-3, ent_coef=0.01, gamma=0.95),
     option_env=OptionEnvConfig(switch_every=50, eps_prox=PUSHER.eps_prox_state, use_changepoint=False,
                                rel_scale=10.0),
     eps_causal=0.02, eval_envs=16, eval_steps=300, embed_dim=256, name="block",

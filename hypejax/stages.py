@@ -98,7 +98,10 @@ class LoopState:
     ``reward_data``: len(data) when the reward object was last tried;
     ``relearns``: times the reward level was learned again (``max_relearns``);
     ``kept``: ``(score, hierarchy, levels)`` of the best-scoring reward level
-    while a new one is learned, or ()."""
+    while a new one is learned, or (); ``partners``: the objects reward levels
+    bring their source to (:class:`LearnedObject`: ``level`` the reward
+    level's, ``f1`` the reward proposal's Eq. 3; from pixels found by the
+    partner search), which no level controls."""
 
     hierarchy: hi.Hierarchy
     objects: tuple = ()
@@ -117,6 +120,7 @@ class LoopState:
     reward_data: int = -1
     relearns: int = 0
     kept: tuple = ()
+    partners: tuple = ()
     finished: bool = False
     success: bool = False
     reason: str = ""
@@ -480,6 +484,9 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
     cfg = ctx.config
     oset = dataclasses.replace(res.option_set, name=lvl.name)
     s = dataclasses.replace(s, hierarchy=s.hierarchy.add(oset), levels=s.levels + (lvl,), candidate=None)
+    if lvl.kind == "reward" and lvl.target not in {o.name for o in s.partners}:
+        s = dataclasses.replace(s, partners=s.partners + (
+            LearnedObject(lvl.target, cand.source, s.hierarchy.depth, cand.f1, cand.perception),))
     if cfg.stop_rule == "evaluation":
         keep = np.asarray(res.causal.passed)
         ext, steps = np.asarray(res.extrinsic_learned)[keep], np.asarray(res.steps_learned)[keep]

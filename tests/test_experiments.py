@@ -222,18 +222,18 @@ def test_full_breakout_loop_reaches_the_papers_score_from_pixels(tmp_path):
 
 @pytest.mark.slow
 def test_full_pusher_loop_learns_gripper_block_and_reward_options(tmp_path):
-    """The full pusher loop with perfect perception, seed 0 (the paper's
-    setting): the gripper (s0) from the actions, the block (s2) from the
-    gripper, then the reward object, near the target (s4), over the block
-    options (Sec. IV.A), and its reward option succeeds in most test
-    episodes. Seed 0 (2026-12-15): 72% (the paper's 90-95% is reached by
-    other seeds, RESULTS.md), random block options 13%, flat PPO on the true
-    state 3% after 8M steps."""
-    res = pusher.main(["--out", str(tmp_path / "pu"), "--seed", "0", "--quiet", "--test-games", "64"])
+    """Issue 14: the full pusher loop with perfect perception, seed 0 (the
+    paper's setting): the gripper (s0) from the actions, the block (s2) from
+    the gripper, then the reward object, near the target (s4), over the block
+    options (Sec. IV.A); its reward option reaches the paper's success rate
+    in the run's own 100-episode test (random block options: 13%; flat PPO on
+    the true state: 3% after 8M steps; every seed: RESULTS.md). About 5
+    minutes on 2 cores."""
+    res = pusher.main(["--out", str(tmp_path / "pu"), "--seed", "0", "--quiet"])
     assert [(l["source"], l["target"], l["kind"]) for l in res["levels"]] == [
         ("actions", "s0", "object"), ("s0", "s2", "object"), ("s2", "s4", "reward")], res["levels"]
     assert res["finished"], res["reason"]
-    assert res["score"] >= 0.5, res["score"]
+    assert res["score"] >= 0.9, {k: res[k] for k in ("score", "frames", "reason")}
 
 
 @pytest.mark.slow
@@ -244,7 +244,8 @@ def test_full_pusher_loop_from_pixels_reaches_the_reward_level(tmp_path):
     mask too small, are not taken for a new object; the target, which never
     moves, is found by the reward-partner search; and the reward option over
     the block options succeeds far more often than random block options
-    (13%). About 45 minutes on 2 cores (RESULTS.md)."""
+    (13%). About 90 minutes on 2 cores, most of it in CMA-ES searches on D
+    (RESULTS.md)."""
     res = pusher.main(["--perception", "pixels", "--out", str(tmp_path / "px"), "--seed", "0", "--quiet",
                        "--test-games", "64"])
     assert [(l["source"], l["kind"]) for l in res["levels"]] == [
@@ -302,3 +303,23 @@ def test_learning_curve_references_are_the_paper_and_the_baselines(tmp_path):
                     {"label": "PPO-pixels (n=3, median)", "frames": 100_000.0, "score": 4.0}]
     assert breakout.references_for("pusher", tmp_path / "absent") == []
     assert [r["label"] for r in breakout.references_for("pusher", tmp_path)] == ["Random (n=1, median)"]
+
+
+def test_grading_covers_the_reward_levels_partner():
+    # From pixels the pusher's target is no learned object (nothing moves it)
+    # but the reward level's partner; the ground-truth grading includes it.
+    import types
+
+    from hypejax import perception
+    from tests.test_loop import _IntensityCentroid
+
+    def obj(name, value):
+        return {"name": name, "source": "obj2", "level": 3, "f1": 0.5,
+                "perception": perception.learned(_IntensityCentroid(value), None)}
+
+    result = types.SimpleNamespace(objects=[], partners=[obj("obj3", 1.0)])
+    rows = breakout.grade_extractors("Pusher-pixels", (), result, jax.random.PRNGKey(0), 200)
+    assert [(r["object"], r["matches"]) for r in rows] == [("obj3", "target")] and rows[0]["within_2px"] >= 0.9, rows
+    result = types.SimpleNamespace(objects=[obj("obj2", 2.0 / 3.0)], partners=[])
+    assert [r["matches"] for r in breakout.grade_extractors("Pusher-pixels", (), result, jax.random.PRNGKey(0), 200)] \
+        == ["block"]

@@ -53,9 +53,8 @@ def test_pusher_block_options(pusher):
     diff = np.asarray(b["learned"]) - np.asarray(b["random"])
     pushes = d.argmin(axis=0)
     # Pushes clearly above random and the causal test, for at least three of
-    # the four directions: a PPO head that never sees its first push stays at
-    # zero and is dropped (seed 0, 800k steps, 2026-12-15: all four 0.23-0.27
-    # pushes/step vs <= 0.0008 random; with 400k steps seed 1 lost "down").
+    # the four directions: a PPO head that never sees its first push, even
+    # when learned once more alone, stays at zero and is dropped.
     ok = (hl[pushes] >= 2.0 * hr[pushes] + 0.01) & np.asarray(b["passed"])[pushes]
     assert ok.sum() >= 3, (hl, hr, diff)
     assert h.depth >= 2 and h.levels[1].num_options == b["num_confirmed"] >= 3
@@ -111,14 +110,3 @@ def test_pusher_reward_option_succeeds(pusher):
     assert all(rep["reward"]["passed"]), rep["reward"]
     s = rep["success"]
     assert s["success_rate_option"] >= 0.4 and s["success_rate_option"] >= 3 * s["success_rate_random_block_options"], s
-
-
-def test_pusher_loop_from_the_state_succeeds(tmp_path):
-    # Issue 14: the automatic loop (perfect perception, the full preset) on
-    # one seed reaches the paper's success rate in its own 100-episode test
-    # (every seed: RESULTS.md). About 5 minutes.
-    from experiments import pusher as experiment
-
-    res = experiment.main(["--seed", "0", "--out", str(tmp_path / "run"), "--quiet"])
-    assert res["score"] >= 0.9, {k: res[k] for k in ("score", "frames", "reason")}
-    assert [l["name"] for l in res["levels"]] == ["s0", "s2", "reward"]

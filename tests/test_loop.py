@@ -330,8 +330,15 @@ def test_reward_stage_picks_the_partner_of_reward_changes_and_adds_a_reward_leve
     assert state.hierarchy.depth == 2 and state.levels[-1].kind == "reward"
     top = state.hierarchy.levels[-1]
     assert top.source.start == 0 and top.target.start == 4 and top.num_actions == state.hierarchy.levels[0].num_options
-    # Not a located object: the reward level adds no discovery source.
+    # Not a located object: the reward level adds no discovery source, but
+    # its partner is kept (with its perception) for the result and grading.
     assert [o.name for o in state.objects] == ["s0"]
+    assert [(o.name, o.source, o.level) for o in state.partners] == [("s4", "s0", 2)]
+    assert state.partners[0].perception.start == 4
+    res = loop.result_of(state, [])
+    assert [p["name"] for p in res.partners] == ["s4"] and [o["name"] for o in res.objects] == ["s0"]
+    checkpoint.save_tree(tmp_path / "s", state)
+    assert checkpoint.load_tree(tmp_path / "s")[0].partners == state.partners
     # Nothing can be added above a reward level: the loop ends there, on its score.
     assert state.finished and loop.next_stage(state) is None
     assert state.success or "no level can be added above it" in state.reason
