@@ -208,6 +208,16 @@ def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     """Sec. III.A: a new object whose motion changes near the current source (Eq. 4)."""
     cfg, out, t0 = ctx.config, Events(), time.perf_counter()
     src_name, src_p = s.sources()[s.source]
+    sub = _controller(ctx, s, src_name)
+    if sub is not None and sub.depth != s.hierarchy.depth:
+        # The hierarchy is a chain: an object found from this source would get
+        # options over it that cannot join H (evaluate abandons them), so the
+        # search -- minutes of CMA-ES on all of D from pixels -- is skipped.
+        why = (f"the hierarchy is a chain of depth {s.hierarchy.depth}: an option set over {src_name} "
+               f"(level {sub.depth + 1}) cannot join it; not searched")
+        out.log("abandon", source=src_name, why=why)
+        out.say(f"discovery from {src_name}: skipped ({why})")
+        return _next_source(ctx, s, out, "not addable to the chain")
     data = rollouts.concatenate(s.data)
     res = (_discover_state if cfg.perception == "state" else _discover_pixels)(cfg, s, src_p, data, key)
     found, f1, eps, name = res["found"], res["f1"], res["eps_f1"], res["name"]

@@ -460,6 +460,32 @@ def test_from_pixels_an_extractor_inside_a_learned_objects_mask_is_no_new_object
     assert [f for e, f in events if e == "discovery"][0]["inside_mask"]["obj1"] < 0.5
 
 
+def test_discovery_from_a_source_whose_options_cannot_join_the_chain_is_skipped(monkeypatch):
+    # After the gripper's level H is a chain of depth 1: an object found from
+    # the primitive actions would get options over them (level 1), which
+    # evaluate would abandon. The search is not run; the object source is.
+    env, params = envs.make("Pusher")
+    ctx = stages.Context(env, params, tiny_pusher())
+    state = stages.LoopState(hierarchy=hierarchy.hierarchy(env.num_actions))
+    while not (state.hierarchy.depth == 1 and loop.next_stage(state)[0].startswith("discover")):
+        _, stage = loop.next_stage(state)
+        state, _ = stage(ctx, state, jax.random.fold_in(jax.random.PRNGKey(0), state.stage))
+        state = dataclasses.replace(state, stage=state.stage + 1)
+    assert loop.next_stage(state)[0] == "discover_actions" and state.source == 0
+    searched = []
+    real = stages._discover_state
+    monkeypatch.setattr(stages, "_discover_state", lambda cfg, s, src_p, *a: searched.append(src_p) or real(
+        cfg, s, src_p, *a))
+    skipped, events = stages.discover(ctx, state, jax.random.PRNGKey(1))
+    assert searched == [] and skipped.source == 1 and skipped.candidate is None
+    (why,) = [f["why"] for e, f in events if e == "abandon"]
+    assert "chain of depth 1" in why and "not searched" in why
+    assert not [e for e, _ in events if e == "discovery"]
+    assert loop.next_stage(skipped)[0] == "discover_s0"
+    _, events = stages.discover(ctx, skipped, jax.random.PRNGKey(1))
+    assert len(searched) == 1 and [f["source"] for e, f in events if e == "discovery"] == ["s0"]
+
+
 def test_remnant_fraction():
     t = np.zeros((4, 2))
     masked = [t + [3.0, 6.0], t + [5.0, 0.0], t]
