@@ -286,14 +286,8 @@ def _check_config(config: Any) -> None:
 
 # ------------------------------------------------------------ preprocessing
 def check_frames(frames: Any, name: str = "frames") -> jax.Array:
-    frames = jnp.asarray(frames)
-    if frames.ndim != 3:
-        raise ValueError(f"{name} must have shape [T, H, W] (one channel), got {frames.shape}")
-    if frames.shape[0] == 0:
-        raise ValueError(f"{name} is empty (T = 0)")
-    if not (jnp.issubdtype(frames.dtype, jnp.integer) or jnp.issubdtype(frames.dtype, jnp.floating)):
-        raise TypeError(f"{name} must be integer or float, got dtype {frames.dtype}")
-    return frames
+    """``frames`` [T, H, W] checked (:func:`frames_view`) as a JAX array."""
+    return jnp.asarray(frames_view(frames, name))
 
 
 def _input_scale(dtype: Any, config: ExtractorConfig) -> float:
@@ -437,9 +431,10 @@ def _median_rows(frames: jax.Array) -> jax.Array:
 
 
 def frames_view(frames: Any, name: str = "frames") -> Any:
-    """``frames`` [T, H, W] checked as :func:`check_frames` does, but a numpy
-    or JAX array is returned as it is, not copied (a long recording is then
-    copied a chunk at a time by its consumer); anything else becomes numpy."""
+    """``frames`` checked: shape [T, H, W] with T > 0, integer or float. A
+    numpy or JAX array is returned as it is, not copied (a long recording is
+    then copied a chunk at a time by its consumer); anything else becomes
+    numpy. :func:`check_frames` is the same as a JAX array."""
     if not (hasattr(frames, "shape") and hasattr(frames, "dtype")):
         frames = np.asarray(frames)
     if len(frames.shape) != 3:

@@ -209,12 +209,11 @@ def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     cfg, out, t0 = ctx.config, Events(), time.perf_counter()
     src_name, src_p = s.sources()[s.source]
     sub = _controller(ctx, s, src_name)
-    if sub is not None and sub.depth != s.hierarchy.depth:
-        # The hierarchy is a chain: an object found from this source would get
-        # options over it that cannot join H (evaluate abandons them), so the
-        # search -- minutes of CMA-ES on all of D from pixels -- is skipped.
-        why = (f"the hierarchy is a chain of depth {s.hierarchy.depth}: an option set over {src_name} "
-               f"(level {sub.depth + 1}) cannot join it; not searched")
+    if sub is not None and (why := _off_chain(s, sub, src_name)):
+        # An object found from this source would get options that cannot join
+        # H (evaluate abandons them), so the search -- minutes of CMA-ES on all
+        # of D from pixels -- is skipped.
+        why += "; not searched"
         out.log("abandon", source=src_name, why=why)
         out.say(f"discovery from {src_name}: skipped ({why})")
         return _next_source(ctx, s, out, "not addable to the chain")
@@ -429,14 +428,13 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     else:
         src_p = s.sources()[s.source][1]
         sub = _controller(ctx, s, cand.source)
-        why = None
+        # discover skips sources off the chain; a candidate built by hand, or
+        # one in a checkpoint written before that, still meets this guard.
         if sub is None:
             why = f"no option set controls {cand.source}, so its options cannot be actions"
-        elif sub.depth != s.hierarchy.depth:
-            # The hierarchy is a chain: such a set could not be added even if confirmed.
-            why = (f"the hierarchy is a chain of depth {s.hierarchy.depth}: an option set over {cand.source} "
-                   f"(level {sub.depth + 1}) cannot join it; not evaluated")
-        if why is not None:
+        elif why := _off_chain(s, sub, cand.source):
+            why += "; not evaluated"
+        if why:
             out.log("abandon", source=cand.source, target=cand.name, why=why)
             return _next_source(ctx, s, out, "source not controlled" if sub is None else "not addable to the chain")
         econf = cfg.evaluation_for(sub.depth + 1)
@@ -485,6 +483,15 @@ def _controller(ctx: Context, s: LoopState, src_name: str) -> hi.Hierarchy | Non
         if lvl.target == src_name:
             return hi.hierarchy(ctx.env.num_actions, tuple(s.hierarchy.levels[: i + 1]))
     return None
+
+
+def _off_chain(s: LoopState, sub: hi.Hierarchy, src_name: str) -> str:
+    """Why an option set over ``src_name`` (acting through ``sub``) cannot
+    join H, a chain: its level is not the next one; "" when it can."""
+    if sub.depth == s.hierarchy.depth:
+        return ""
+    return (f"the hierarchy is a chain of depth {s.hierarchy.depth}: an option set over {src_name} "
+            f"(level {sub.depth + 1}) cannot join it")
 
 
 def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, key: jax.Array,
