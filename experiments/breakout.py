@@ -1,6 +1,6 @@
 """Breakout from pixels with the automatic HyPE loop.
 
-    python -m experiments.breakout [--quick] [--seed N | --seeds LIST] [--out DIR] [--resume | --overwrite]
+    python -m experiments.breakout [--quick] [--env {clone,ale}] [--seed N | --seeds LIST] [--out DIR] [--resume | --overwrite]
                                    [--set PATH=VALUE ...] [--max-stages K] [--frame-budget F]
                                    [--test-games G] [--print-config] [--quiet]
 
@@ -529,15 +529,28 @@ class Progress:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = parser(__doc__, ENV)
+    ap.add_argument("--env", choices=("clone", "ale"), default="clone",
+                    help="clone: the paper's 84x84 Breakout (envs.breakout, pure JAX); ale: Atari Breakout "
+                         "of the Arcade Learning Environment (envs.ale; needs pip install -e '.[ale]')")
     args = ap.parse_args(argv)
-    config, out = configure(ap, args, ENV, presets.quick("breakout") if args.quick else presets.full("breakout"))
+    config = presets.quick("breakout") if args.quick else presets.full("breakout")
+    key, metric, title = ENV, SCORE_METRIC, "HyPE on Breakout (pixels)"
+    if args.env == "ale":
+        try:
+            import ale_py  # noqa: F401
+        except ImportError:
+            ap.error("--env ale needs ale-py: pip install -e '.[ale]'")
+        # The same preset on ALE frames; max_steps_in_episode means agent steps there too.
+        config = presets.overlay(config, {"env_name": "ALE-Breakout"})
+        key, metric, title = "breakout-ale", "points per 5-life game", "HyPE on ALE Breakout (pixels)"
+    config, out = configure(ap, args, key, config)
     if args.print_config:
         print(config)
         return {"config": config}
     games = args.test_games or (4 if args.quick else 20)
     steps = 1000 if args.quick else 20_000
     # A game ends after 5 balls or the preset's truncation limit.
-    return run_seeds(args, ENV, "HyPE", config, SCORE_METRIC, games, steps, "HyPE on Breakout (pixels)", out)
+    return run_seeds(args, key, "HyPE", config, metric, games, steps, title, out)
 
 
 if __name__ == "__main__":
