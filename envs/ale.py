@@ -32,9 +32,10 @@ bridge keeps the API's functional contract instead of approximating the game:
   one after another on the host (``vmap_method="expand_dims"``); there is no
   parallelism inside one call. ``jit`` traces the callback once.
 
-Preprocessing (the DQN / Machado et al. 2018 protocol, minus sticky actions):
-grayscale, the last raw frame of a step (or, with ``max_pool``, the
-pixel-wise max of its last two), bilinear resize of 210x160 to 84x84 (``jax.image.resize``),
+Preprocessing (DQN's, Mnih et al. 2015, without sticky actions, which
+Machado et al. 2018 add): grayscale, the last raw frame of a step (or, with
+``max_pool``, the pixel-wise max of its last two), bilinear resize of
+210x160 to 84x84 (``jax.image.resize``'s weights),
 ``frame_skip`` raw frames per agent step (4), ``max_steps_in_episode`` agent
 steps before truncation (27,000 = 108k frames). ``fire_on_life_loss``
 presses FIRE after each lost life and after the reset (Breakout serves the
@@ -45,7 +46,7 @@ NOOP, FIRE, RIGHT, LEFT (0..3); any other value is a NOOP.
 ``reward`` is the game's score change (1, 4 or 7 points a brick, by row);
 ``info``: ``life_lost`` (bool), ``lives`` (int32, after the step),
 ``blocks_hit`` (int32, bricks broken in the step), ``ale_frames`` (int32, raw
-emulator frames the step played, no-ops and FIREs included).
+emulator frames the step played, its FIRE after a lost life included).
 
 Ground truth (tests and evaluation only; the HyPE pipeline never reads it)
 comes from the RAM, with the public AtariARI annotations: player x =

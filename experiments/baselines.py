@@ -1,6 +1,6 @@
 """Baselines of the paper's comparisons (Sec. IV, Tables I and II), in the same framework.
 
-``python -m experiments.baselines --env breakout|pusher --budget FRAMES [--methods ...]
+``python -m experiments.baselines --env breakout|pusher|breakout-ale --budget FRAMES [--methods ...]
 [--seeds LIST] [--quick] [--out DIR]``
 
 Methods (each returns a learning curve ``[[frames, score], ...]`` and a final
@@ -99,7 +99,7 @@ __all__ = [
 
 RESULTS_SCHEMA = {
     "method": "str: HyPE | PPO-pixels | PPO-state | Base-CMAES | Random | ...",
-    "env": "str: breakout | pusher",
+    "env": "str: breakout | pusher | breakout-ale",
     "seed": "int",
     "frames": "int: all env frames used for learning",
     "score": "float: final test score (Breakout blocks per 5-ball game, Pusher success rate)",
@@ -110,8 +110,11 @@ RESULTS_SCHEMA = {
 
 METHODS = {"ppo-pixels": "PPO-pixels", "ppo-state": "PPO-state", "cmaes": "Base-CMAES",
            "random": "Random", "brax-ppo-state": "brax-PPO-state", "brax-es": "brax-ES"}
-ENVS = ("breakout", "pusher")
-SCORE_METRIC = {"breakout": "blocks per 5-ball game", "pusher": "success rate"}
+ENVS = ("breakout", "pusher", "breakout-ale")
+SCORE_METRIC = {"breakout": "blocks per 5-ball game", "pusher": "success rate",
+                "breakout-ale": "points per 5-life game"}
+# ALE Breakout (envs.ale) has frames only: its RAM is ground truth for evaluation.
+PIXEL_ONLY = {"breakout-ale": ("ppo-pixels", "random")}
 WRAP_KINDS = ("pixels", "scaled", "breakout-features")
 
 
@@ -335,6 +338,10 @@ def quick_config(budget: int | None = None) -> BaselineConfig:
 def _base_env(env: str, pixels: bool, cap: int):
     if env not in ENVS:
         raise ValueError(f"env must be one of {ENVS}, got {env!r}")
+    if env == "breakout-ale":
+        if not pixels:
+            raise ValueError("breakout-ale has pixel observations only (methods: ppo-pixels, random)")
+        return envs.make("ALE-Breakout", max_steps_in_episode=cap)
     if env == "breakout":
         # The game cap is a static param: one value for training and test.
         return envs.make("Breakout" if pixels else "Breakout-state", max_steps_in_episode=cap)
@@ -406,7 +413,7 @@ def _result(method: str, env: str, seed: int, frames: int, score: float,
 def run_random(env: str, key: jax.Array, config: BaselineConfig, seed: int = 0) -> dict:
     """Uniformly random play: ``config.test_games`` games; curve = running mean."""
     t0 = time.perf_counter()
-    e, p = state_env(env, config.test_steps)
+    e, p = _base_env(env, True, config.test_steps) if env in PIXEL_ONLY else state_env(env, config.test_steps)
     scores, lengths = (np.asarray(x) for x in evaluate_policy(
         e, p, None, key, config.test_games, config.test_steps))
     frames = np.cumsum(lengths)
@@ -433,7 +440,7 @@ def run_ppo(env: str, key: jax.Array, config: BaselineConfig, pixels: bool, seed
     if pixels:
         base, p = _base_env(env, True, config.test_steps)
         e = ObsWrapper(base, "pixels", stack=config.stack)
-        scale = 1.0 / 255.0 if env == "breakout" else 1.0
+        scale = 1.0 / 255.0 if env in ("breakout", "breakout-ale") else 1.0
         net = NatureCNN(base.num_actions, channels=config.cnn_channels, scale=scale)
     else:
         e, p = state_env(env, config.test_steps)
@@ -557,6 +564,9 @@ def run_baseline(method: str, env: str, key: jax.Array, config: BaselineConfig,
         raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
     if env not in ENVS:
         raise ValueError(f"env must be one of {ENVS}, got {env!r}")
+    if env in PIXEL_ONLY and method not in PIXEL_ONLY[env]:
+        raise ValueError(f"{env} has pixel observations only: method must be one of {PIXEL_ONLY[env]}, "
+                         f"got {method!r}")
     if method == "random":
         return run_random(env, key, config, seed)
     if method == "cmaes":
@@ -633,9 +643,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help=f"learning frames per method (default: {BaselineConfig().budget:,}; "
                          f"{quick_config().budget:,} with --quick)")
     ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), metavar="METHOD",
-                    default=["random", "cmaes", "ppo-state", "ppo-pixels"],
+                    default=None,
                     help=f"the baselines to run, of {', '.join(sorted(METHODS))} (default: random cmaes ppo-state "
-                         "ppo-pixels; the brax ones need the brax extra)")
+                         "ppo-pixels; breakout-ale: random ppo-pixels; the brax ones need the brax extra)")
     ap.add_argument("--seeds", type=cli.seed_list, default=(0,), metavar="LIST",
                     help="seeds, e.g. 0-4 or 0,3 (default: 0)")
     ap.add_argument("--quick", action="store_true", help="CPU smoke-test sizes")
@@ -645,9 +655,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     help="step cap of a game, in training and test (default: Breakout 20000, as "
                          "experiments.breakout's test; Pusher 5000, its episodes end at 300)")
     args = ap.parse_args(argv)
+    if args.methods is None:
+        args.methods = list(PIXEL_ONLY.get(args.env, ("random", "cmaes", "ppo-state", "ppo-pixels")))
+    if args.env in PIXEL_ONLY and set(args.methods) - set(PIXEL_ONLY[args.env]):
+        ap.error(f"--env {args.env} has pixel observations only: --methods must be among {PIXEL_ONLY[args.env]}")
     config = quick_config(args.budget) if args.quick else BaselineConfig(
         budget=args.budget or BaselineConfig().budget,
-        test_steps=args.test_steps or (20_000 if args.env == "breakout" else 5_000))
+        test_steps=args.test_steps or (5_000 if args.env == "pusher" else 20_000))
     if args.quick and args.test_steps:
         config = replace(config, test_steps=args.test_steps)
     results = []

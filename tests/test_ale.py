@@ -189,3 +189,15 @@ def test_vmap_over_actions_from_one_state(env_params):
     batched = jax.vmap(lambda a: env.step(k, s, a, params)[1])(acts)
     for i in range(4):
         assert _leaves_equal(jax.tree.map(lambda x: x[i], batched), env.step(k, s, acts[i], params)[1])
+
+
+def test_baselines_on_ale_breakout_play_pixels_only(tmp_path):
+    from experiments import baselines
+
+    (res,) = baselines.main(["--env", "breakout-ale", "--quick", "--methods", "random", "--out", str(tmp_path)])
+    assert res["env"] == "breakout-ale" and res["score_metric"] == "points per 5-life game"
+    assert res["frames"] > 0 and res["score"] >= 0
+    with pytest.raises(ValueError, match="pixel observations only"):
+        baselines.run_baseline("ppo-state", "breakout-ale", jax.random.PRNGKey(0), baselines.quick_config(), 0)
+    with pytest.raises(SystemExit):
+        baselines.main(["--env", "breakout-ale", "--methods", "cmaes", "--out", str(tmp_path)])
