@@ -283,7 +283,7 @@ def _reset_table(params: EnvParams):
     """Every state a reset can start from, computed once per params: for n =
     0..noop_max, the power-on state after n no-op agent steps and FIRE
     (``fire_on_life_loss``). As the lane arrays of :func:`_stack`, each with
-    a leading axis of noop_max + 1."""
+    a leading axis of noop_max + 1, the frames already resized to 84x84."""
     k = (params.frame_skip, params.noop_max, params.fire_on_life_loss, params.max_pool)
     if k not in _RESETS:
         with _HOST.lock:
@@ -300,7 +300,10 @@ def _reset_table(params: EnvParams):
                 lanes.append(_lane(ale, buf, params.max_pool))
                 # The boot emulator stays in the boot state for the next n.
                 _HOST.free.append(_HOST.pool.pop(lanes[-1][1].tobytes()))
-        _RESETS[k] = _stack(lanes, len(boot))
+        snap, tok, raw, ram, lives = _stack(lanes, len(boot))
+        # Resized here, once: the auto-reset branch every step computes then
+        # costs a gather, not a resize.
+        _RESETS[k] = (snap, tok, _resize_np(raw), ram, lives)
     return _RESETS[k]
 
 
@@ -345,6 +348,12 @@ _W_ROWS = _resize_weights(RAW_SHAPE[0], SCREEN)
 _W_COLS = _resize_weights(RAW_SHAPE[1], SCREEN)
 
 
+def _resize_np(raw: np.ndarray) -> np.ndarray:
+    """:func:`_resize` on the host (float32; for tables built once)."""
+    img = np.einsum("rh,...hw,cw->...rc", _W_ROWS, raw.astype(np.float32), _W_COLS)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
 def _resize(raw: jax.Array) -> jax.Array:
     """uint8[..., 210, 160] -> uint8[..., 84, 84]: ``jax.image.resize(..., "bilinear")``
     as two matrix products (the same values, a few times faster on CPU)."""
@@ -385,8 +394,9 @@ class ALEBreakout(Environment[EnvState, EnvParams]):
         # auto-reset that every step computes costs a gather.
         table = _reset_table(params)
         n = jax.random.randint(key, (), 0, params.noop_max + 1, dtype=jnp.int32)
-        lane = tuple(jnp.asarray(x)[n] for x in table)
-        return _state(lane, jnp.int32(0), jnp.int32(0))
+        snap, tok, frame, ram, lives = (jnp.asarray(x)[n] for x in table)
+        return EnvState(snapshot=snap, token=tok, frame=frame, ram=ram, lives=lives, time=jnp.int32(0),
+                        score=jnp.int32(0))
 
     def step_env(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
         S = _snapshot_len()
