@@ -301,9 +301,11 @@ def _reset_table(params: EnvParams):
                 # The boot emulator stays in the boot state for the next n.
                 _HOST.free.append(_HOST.pool.pop(lanes[-1][1].tobytes()))
         snap, tok, raw, ram, lives = _stack(lanes, len(boot))
-        # Resized here, once: the auto-reset branch every step computes then
-        # costs a gather, not a resize.
-        _RESETS[k] = (snap, tok, _resize_np(raw), ram, lives)
+        # Resized here, once (evaluated now even when called while tracing):
+        # the auto-reset branch every step computes then costs a gather.
+        with jax.ensure_compile_time_eval():
+            frames = np.asarray(jax.jit(_resize)(raw))
+        _RESETS[k] = (snap, tok, frames, ram, lives)
     return _RESETS[k]
 
 
@@ -346,12 +348,6 @@ def _resize_weights(n_in: int, n_out: int) -> np.ndarray:
 
 _W_ROWS = _resize_weights(RAW_SHAPE[0], SCREEN)
 _W_COLS = _resize_weights(RAW_SHAPE[1], SCREEN)
-
-
-def _resize_np(raw: np.ndarray) -> np.ndarray:
-    """:func:`_resize` on the host (float32; for tables built once)."""
-    img = np.einsum("rh,...hw,cw->...rc", _W_ROWS, raw.astype(np.float32), _W_COLS)
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
 def _resize(raw: jax.Array) -> jax.Array:
