@@ -53,7 +53,8 @@ comes from the RAM, with the public AtariARI annotations: player x =
 ram[72], ball x = ram[99], ball y = ram[101]. Their offsets to rendered
 pixels were calibrated against the 210x160 frames (``tests/test_ale.py``
 checks them); ``true_positions`` maps them to 84x84 pixel-index
-coordinates. ``ball_visible`` is False while no ball is in play (ball y 0).
+coordinates. ``ball_visible`` is False while no ball is in play (ball y 0) and once
+it has passed the paddle, where the playfield ends and it is not drawn.
 
 Needs the ``ale`` extra: ``pip install -e '.[ale]'`` (ale-py ships the ROM).
 """
@@ -93,13 +94,18 @@ _PADDLE_HALF_WIDTH = 8.0
 _PLAYFIELD_COLS = (8.0, 152.0)
 _BALL_X_OFFSET = -48.5
 _BALL_Y_OFFSET = 10.5
+# The playfield ends below the paddle: a ball past raw row 195 is in play
+# (RAM y > 0) but not drawn.
+_BALL_LAST_ROW_RAW = 195.0
 
 
 def calibration() -> dict[str, float]:
     """The RAM -> raw-frame offsets ``true_positions`` uses (px of the
-    210x160 frame): ``{"paddle_row", "paddle_x", "ball_x", "ball_y"}``."""
+    210x160 frame): ``{"paddle_row", "paddle_x", "ball_x", "ball_y"}``, and
+    ``"ball_last_row"``: the raw row below which a ball is not drawn
+    (``ball_visible``)."""
     return {"paddle_row": _PADDLE_ROW_RAW, "paddle_x": _PADDLE_X_OFFSET,
-            "ball_x": _BALL_X_OFFSET, "ball_y": _BALL_Y_OFFSET}
+            "ball_x": _BALL_X_OFFSET, "ball_y": _BALL_Y_OFFSET, "ball_last_row": _BALL_LAST_ROW_RAW}
 
 
 @struct.dataclass
@@ -441,9 +447,17 @@ class ALEBreakout(Environment[EnvState, EnvParams]):
         ball = to84(ram[..., _RAM_BALL_Y] + _BALL_Y_OFFSET, ram[..., _RAM_BALL_X] + _BALL_X_OFFSET)
         return {"paddle": paddle, "ball": ball}
 
+    def true_visible(self, state: EnvState) -> dict[str, jax.Array]:
+        """Whether each object of ``true_positions`` is drawn (bool): the
+        paddle always, the ball while ``ball_visible``. Evaluation only."""
+        return {"paddle": jnp.ones_like(self.ball_visible(state)), "ball": self.ball_visible(state)}
+
     def ball_visible(self, state: EnvState) -> jax.Array:
-        """bool: a ball is in play (RAM ball y > 0). Evaluation only."""
-        return self._check_state(state).ram[..., _RAM_BALL_Y] > 0
+        """bool: a ball is drawn: in play (RAM ball y > 0) and not yet past
+        the bottom of the playfield, below the paddle, where it is no longer
+        drawn. Evaluation only."""
+        y = self._check_state(state).ram[..., _RAM_BALL_Y].astype(jnp.float32)
+        return (y > 0) & (y + _BALL_Y_OFFSET < _BALL_LAST_ROW_RAW)
 
 
 def _lane_shapes(S: int):

@@ -168,7 +168,8 @@ def grade_extractors(env_name: str, env_overrides: tuple, result: loop.HyPEResul
     object (``env.true_positions`` via ``hypejax.data.collect_random``).
 
     Returns per object: the true object it matches, median error (px) and the
-    fraction of frames within 2 px.
+    fraction of frames within 2 px (of the frames that draw the true object,
+    where the env says: ``Dataset.true_visible``).
     """
     seen = result.objects + result.partners
     if not any(o["perception"].kind != "state" for o in seen):
@@ -184,6 +185,10 @@ def grade_extractors(env_name: str, env_overrides: tuple, result: loop.HyPEResul
         best = None
         for name, tp in ds.true_pos.items():
             err = np.linalg.norm(pred - np.asarray(tp), axis=-1)
+            if ds.true_visible is not None and name in ds.true_visible:
+                err = err[np.asarray(ds.true_visible[name], bool)]  # frames that draw it
+            if err.size == 0:
+                continue
             cand = (float(np.median(err)), float((err <= 2.0).mean()), name)
             if best is None or cand[0] < best[0]:
                 best = cand

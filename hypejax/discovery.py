@@ -131,6 +131,16 @@ class DiscoveryConfig:
             in at least this fraction of the valid frames, else it is not
             taken (0 = no test). An object that rests may be part of the
             background: searches with given changes use 0.
+        foreground_input: the CNN sees the frame minus the background (the
+            scene behind the learned objects), signed, instead of the frame
+            (:func:`hypejax.extractors.preprocess`): walls and bricks give
+            no evidence, so a dim object need not outshine them.
+        unsteady: pixels that differ from the background in at least this
+            fraction of the frames, the learned objects painted over, are
+            painted over too, in the search and at run time
+            (:func:`hypejax.extractors.unsteady_pixels`): a moving object
+            covers any one pixel in few frames, a score display does not
+            (0 = off).
         refine: the found object's readout is moved to the centroid of the
             frame's foreground within this many px
             (:func:`hypejax.extractors.refine_on_foreground`; 0 = off). Not
@@ -179,6 +189,8 @@ class DiscoveryConfig:
     changes: str = "motion"
     change_weight: float = 1.0
     min_foreground: float = 0.5
+    foreground_input: bool = False
+    unsteady: float = 0.0
     refine: int = 0
     algorithm: str = "cma_es"
     population: int = 24
@@ -223,6 +235,11 @@ class DiscoveryConfig:
                 raise ValueError(f"DiscoveryConfig.{name} must be a finite number >= 0, got {v!r}")
         if not (0 < self.min_moving <= 1):
             raise ValueError(f"DiscoveryConfig.min_moving must be in (0, 1], got {self.min_moving}")
+        if not isinstance(self.foreground_input, bool):
+            raise ValueError(f"DiscoveryConfig.foreground_input must be a bool, got {self.foreground_input!r}")
+        if not (isinstance(self.unsteady, (int, float)) and not isinstance(self.unsteady, bool)
+                and 0 <= self.unsteady <= 1):
+            raise ValueError(f"DiscoveryConfig.unsteady must be a fraction in [0, 1] (0 = off), got {self.unsteady!r}")
         if not (0 <= self.min_foreground <= 1):
             raise ValueError(f"DiscoveryConfig.min_foreground must be in [0, 1], got {self.min_foreground}")
         if not (0 <= self.eps_f1 < 1):
@@ -301,6 +318,8 @@ class DiscoveryResult:
         frames_per_generation: int, frames each candidate saw per generation.
         wall_time: float seconds, compile included.
         extractor: the extractor's static config.
+        region: bool[H, W] pixels painted over in every frame
+            (``DiscoveryConfig.unsteady``), or None.
     """
 
     params: Any
@@ -315,6 +334,7 @@ class DiscoveryResult:
     frames_per_generation: int = struct.field(pytree_node=False, default=0)
     wall_time: float = struct.field(pytree_node=False, default=0.0)
     extractor: ex.ExtractorConfig = struct.field(pytree_node=False, default=ex.ExtractorConfig())
+    region: Any = None
 
 
 # -------------------------------------------------------------------- loss
@@ -665,9 +685,15 @@ def discover(
         )
 
     ecfg = config.extractor
-    if mask_positions is not None:
+    region = None
+    if mask_positions is not None or config.foreground_input or config.unsteady > 0:
         bg = ex.background_frame(frames) if isinstance(background, str) and background == "median" else background
-        x = ex.preprocess_masked(frames, mask_positions, mask_size, bg, ecfg)
+        if mask_positions is None:
+            mask_positions = np.zeros((T, 0, 2), np.float32)
+        if config.unsteady > 0:
+            region = ex.unsteady_pixels(frames, mask_positions, mask_size, bg, config.unsteady)
+        x = ex.preprocess_masked(frames, mask_positions, mask_size, bg, ecfg, subtract=config.foreground_input,
+                                 region=region)
         _, e_all, src = prepare_search(None, source, ecfg, abstract)
     else:
         x, e_all, src = prepare_search(jnp.asarray(frames), source, ecfg, abstract)
@@ -807,6 +833,7 @@ def discover(
         frames_per_generation=config.window * config.num_windows,
         wall_time=time.perf_counter() - t_start,
         extractor=ecfg,
+        region=None if region is None else jnp.asarray(region),
     )
     if verbose:
         print(
@@ -921,13 +948,23 @@ def discover_masked(
     the caller has them already, else located here; ``changes`` as in
     :func:`discover`."""
     frames = ex.frames_view(frames)
-    bg = ex.background_frame(frames)
     if masked_positions is None:
         masked_positions = [pe.positions(p, frames) for p in masked]
     pos = jnp.stack([jnp.asarray(x) for x in masked_positions], axis=1) if masked else None
+    # The scene behind the learned objects: random play can pin an object in
+    # one place for most frames, and a plain median would paint it back in.
+    bg = ex.background_frame(frames, leave_out=pos, size=tuple(mask_size))
     res = discover(frames, source, config, key, done=done, mask_positions=pos, mask_size=tuple(mask_size),
                    background=bg, changes=changes, verbose=False)
     fn = pe.MaskedExtractor(config=config.extractor, masks=tuple(p.extractor for p in masked),
-                            mask_size=tuple(mask_size), refine=int(config.refine))
-    params = {"net": res.params, "masks": {str(i): p.params for i, p in enumerate(masked)}, "background": bg}
+                            mask_size=tuple(mask_size), refine=int(config.refine),
+                            subtract=bool(config.foreground_input))
+    # At run time the found object is left out too, so that its refinement
+    # and foreground test see it wherever it rests.
+    found = jnp.asarray(res.trajectory, jnp.float32)[:, None]
+    everything = found if pos is None else jnp.concatenate([pos, found], axis=1)
+    scene = ex.background_frame(frames, leave_out=everything, size=tuple(mask_size))
+    params = {"net": res.params, "masks": {str(i): p.params for i, p in enumerate(masked)}, "background": scene}
+    if res.region is not None:
+        params["region"] = np.asarray(res.region, np.uint8)
     return res, pe.learned(fn, params)

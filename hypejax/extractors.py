@@ -70,6 +70,8 @@ __all__ = [
     "mask_objects",
     "background_frame",
     "preprocess_masked",
+    "paint",
+    "unsteady_pixels",
     "frames_view",
     "READOUTS",
 ]
@@ -297,11 +299,17 @@ def _input_scale(dtype: Any, config: ExtractorConfig) -> float:
     return 1.0 / 255.0 if jnp.issubdtype(dtype, jnp.integer) else 1.0
 
 
-def preprocess(frames: jax.Array, config: ExtractorConfig = ExtractorConfig()) -> jax.Array:
+def preprocess(
+    frames: jax.Array, config: ExtractorConfig = ExtractorConfig(), subtract: Any = None
+) -> jax.Array:
     """Normalise (uint8 -> [0, 1]) and max-pool frames.
 
     Args:
         frames: [T, H, W] uint8 or float frames; H and W divisible by ``pool``.
+        subtract: optional [H, W] background, in the frames' units. The CNN
+            then sees the frame minus it (signed foreground, in [-1, 1] for
+            uint8 frames): static structure gives no evidence, so a dim
+            object need not outshine a bright wall.
 
     Returns:
         f32[T, H // pool, W // pool].
@@ -312,7 +320,13 @@ def preprocess(frames: jax.Array, config: ExtractorConfig = ExtractorConfig()) -
     p = config.pool
     if H % p or W % p:
         raise ValueError(f"frame size {(H, W)} is not divisible by pool={p}")
-    x = frames.astype(jnp.float32) * _input_scale(frames.dtype, config)
+    x = frames.astype(jnp.float32)
+    if subtract is not None:
+        bg = jnp.asarray(subtract, jnp.float32)
+        if bg.shape != (H, W):
+            raise ValueError(f"subtract must be an [H, W] = {(H, W)} background, got shape {bg.shape}")
+        x = x - bg[None]
+    x = x * _input_scale(frames.dtype, config)
     if p > 1:
         x = x.reshape(T, H // p, p, W // p, p).max(axis=(2, 4))
     return x
@@ -463,25 +477,65 @@ def apply_extractor(
 
 
 # ------------------------------------------------------------------ masking
-def background_frame(frames: jax.Array, rows_per_chunk: int = 8) -> jax.Array:
+def background_frame(
+    frames: jax.Array,
+    rows_per_chunk: int = 8,
+    leave_out: Any = None,
+    size: tuple[int, int] | int = (6, 11),
+) -> jax.Array:
     """Per-pixel temporal median of ``frames`` [T, H, W] -> [H, W] (same dtype).
 
     The static part of the scene (walls, most blocks) estimated from pixels
     only; :func:`mask_objects` paints learned objects over with it. Computed
     ``rows_per_chunk`` image rows at a time, so that a long recording (e.g.
     200k frames, 5.6 GB as float32) is not copied whole for the sort.
+
+    ``leave_out``: optional f32[T, M, 2] (or [T, 2]) positions of learned
+    objects. Each pixel's median is then taken over the frames in which no
+    object's ``size`` (h, w) box (as :func:`mask_objects` draws it) covers
+    it, so an object that rests in one place in most frames (a paddle pinned
+    against a wall by random play) is not part of the scene behind it; a
+    pixel covered in every frame keeps the plain median. NaN positions
+    cover nothing.
     """
     frames = frames_view(frames)
     dtype = jnp.dtype(frames.dtype)
-    H = frames.shape[1]
-    med = jnp.concatenate([_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk]))
-                           for r in range(0, H, rows_per_chunk)], axis=0)
+    T, H = frames.shape[0], frames.shape[1]
+    if leave_out is None:
+        parts = [_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk])) for r in range(0, H, rows_per_chunk)]
+    else:
+        pos = np.asarray(leave_out, np.float32)
+        pos = pos[:, None, :] if pos.ndim == 2 else pos
+        if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
+            raise ValueError(f"leave_out must have shape [T={T}, M, 2], got {pos.shape}")
+        size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
+        if len(size) != 2 or min(size) < 1:
+            raise ValueError(f"size must be a positive int or (height, width), got {size!r}")
+        pos = jnp.asarray(pos)
+        parts = [_median_rows_left_out(jnp.asarray(frames[:, r:r + rows_per_chunk]), pos, jnp.int32(r), size)
+                 for r in range(0, H, rows_per_chunk)]
+    med = jnp.concatenate(parts, axis=0)
     return med.astype(dtype) if jnp.issubdtype(dtype, jnp.integer) else med
 
 
 @jax.jit
 def _median_rows(frames: jax.Array) -> jax.Array:
     return jnp.median(frames.astype(jnp.float32), axis=0)
+
+
+@partial(jax.jit, static_argnames=("size",))
+def _median_rows_left_out(frames: jax.Array, positions: jax.Array, row0: jax.Array, size: tuple[int, int]) -> jax.Array:
+    _, R, W = frames.shape
+    sh, sw = size
+    rows = row0.astype(jnp.float32) + jnp.arange(R, dtype=jnp.float32)
+    cols = jnp.arange(W, dtype=jnp.float32)
+    # The box test of mask_objects (NaN compares False: covers nothing).
+    dr = jnp.abs(rows[None, None, :] - positions[..., 0:1]) <= (sh - 1) / 2.0 + 0.25
+    dc = jnp.abs(cols[None, None, :] - positions[..., 1:2]) <= (sw - 1) / 2.0 + 0.25
+    covered = jnp.any(dr[:, :, :, None] & dc[:, :, None, :], axis=1)  # [T, R, W]
+    x = frames.astype(jnp.float32)
+    left = jnp.nanmedian(jnp.where(covered, jnp.nan, x), axis=0)
+    return jnp.where(jnp.all(covered, axis=0), jnp.median(x, axis=0), left)
 
 
 def frames_view(frames: Any, name: str = "frames") -> Any:
@@ -507,11 +561,17 @@ def preprocess_masked(
     background: Any,
     config: ExtractorConfig = ExtractorConfig(),
     chunk: int = 4096,
+    *,
+    subtract: bool = False,
+    region: Any = None,
 ) -> jax.Array:
     """``preprocess(mask_objects(frames, positions, size, background), config)``
     in jitted chunks of ``chunk`` frames: f32[T, H // pool, W // pool]. The
     masked frames never exist at full size, so a long recording (numpy or
-    JAX, [T, H, W]) costs its pooled size only; ``positions`` f32[T, M, 2]."""
+    JAX, [T, H, W]) costs its pooled size only; ``positions`` f32[T, M, 2].
+    ``region``: optional bool[H, W] pixels painted with ``background`` in
+    every frame too (:func:`unsteady_pixels`); ``subtract``: the CNN sees
+    the masked frame minus ``background`` (:func:`preprocess`)."""
     frames = frames_view(frames)
     T = frames.shape[0]
     pos = np.asarray(positions, np.float32)
@@ -520,15 +580,83 @@ def preprocess_masked(
     if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
         raise ValueError(f"positions must have shape [T={T}, M, 2], got {pos.shape}")
     bg = jnp.asarray(background)
+    if (subtract or region is not None) and bg.shape != tuple(frames.shape[1:]):
+        raise ValueError(f"subtract and region need an [H, W] background image, got shape {bg.shape}")
+    reg = None if region is None else _check_region(region, frames.shape[1:])
     size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
     return jnp.concatenate([_preprocess_masked_jit(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]),
-                                                   size, bg, config)
+                                                   size, bg, config, bool(subtract), reg)
                             for t in range(0, T, chunk)], axis=0)
 
 
-@partial(jax.jit, static_argnames=("size", "config"))
-def _preprocess_masked_jit(frames, positions, size, background, config):
-    return preprocess(mask_objects(frames, positions, size, background), config)
+@partial(jax.jit, static_argnames=("size", "config", "subtract"))
+def _preprocess_masked_jit(frames, positions, size, background, config, subtract=False, region=None):
+    return preprocess(paint(mask_objects(frames, positions, size, background), region, background), config,
+                      background if subtract else None)
+
+
+def _check_region(region: Any, shape: tuple) -> jax.Array:
+    reg = jnp.asarray(region)
+    if reg.shape != tuple(shape):
+        raise ValueError(f"region must be a bool[H, W] = {tuple(shape)} mask, got shape {reg.shape}")
+    return reg.astype(bool)
+
+
+def paint(frames: jax.Array, region: Any, background: Any) -> jax.Array:
+    """``frames`` [T, H, W] with the pixels of ``region`` (bool[H, W], or
+    None: nothing) replaced by ``background`` ([H, W] or a scalar); same dtype."""
+    if region is None:
+        return frames
+    reg = jnp.asarray(region).astype(bool)
+    bg = jnp.broadcast_to(jnp.asarray(background, jnp.float32), reg.shape)
+    out = jnp.where(reg[None], bg[None], frames.astype(jnp.float32))
+    if jnp.issubdtype(frames.dtype, jnp.integer):
+        out = jnp.round(out)
+    return out.astype(frames.dtype)
+
+
+def unsteady_pixels(
+    frames: Any,
+    positions: Any,
+    size: tuple[int, int] | int,
+    background: Any,
+    fraction: float,
+    tol: float = 2.0 / 255.0,
+    chunk: int = 4096,
+) -> np.ndarray:
+    """bool[H, W]: pixels that differ from ``background`` in at least
+    ``fraction`` of ``frames`` once the learned objects (``positions``
+    f32[T, M, 2], ``size`` (h, w) boxes) are painted over.
+
+    A moving object covers any one pixel in few frames; what differs from
+    the scene in many is no such object: a score display, a hole left in a
+    wall of bricks, the rim of a learned object. ``tol``: in [0, 1] units of
+    intensity (integer frames are read as 0..255).
+    """
+    frames = frames_view(frames)
+    T, H, W = frames.shape
+    if not (0 < fraction <= 1):
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+    pos = np.asarray(positions, np.float32)
+    pos = pos[:, None, :] if pos.ndim == 2 else pos
+    if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
+        raise ValueError(f"positions must have shape [T={T}, M, 2], got {pos.shape}")
+    bg = jnp.asarray(background)
+    if bg.shape != (H, W):
+        raise ValueError(f"background must be an [H, W] = {(H, W)} image, got shape {bg.shape}")
+    size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
+    scale = 255.0 if jnp.issubdtype(frames.dtype, jnp.integer) else 1.0
+    count = np.zeros((H, W), np.int64)
+    for t in range(0, T, chunk):
+        count += np.asarray(_count_off(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]), size, bg,
+                                       jnp.float32(tol * scale)))
+    return count >= fraction * T
+
+
+@partial(jax.jit, static_argnames=("size",))
+def _count_off(frames, positions, size, background, tol):
+    m = mask_objects(frames, positions, size, background).astype(jnp.float32)
+    return jnp.sum(jnp.abs(m - background.astype(jnp.float32)[None]) > tol, axis=0, dtype=jnp.int32)
 
 
 def mask_objects(

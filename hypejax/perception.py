@@ -137,8 +137,12 @@ class MaskedExtractor:
 
     ``masks``: the extractor callables of those objects (each ``fn(params,
     obs) -> float[2]``); params ``{"net": cnn, "masks": {"0": ..., "1": ...},
-    "background": [H, W] frame}``. ``refine``: > 0 moves the CNN's readout to
-    the centroid of the (masked) frame's foreground within ``refine`` px
+    "background": [H, W] frame}``, and ``"region"`` (bool[H, W], optional):
+    pixels painted with the background in every frame
+    (:func:`hypejax.extractors.unsteady_pixels`). ``subtract``: the CNN sees
+    the frame minus the background (``DiscoveryConfig.foreground_input``).
+    ``refine``: > 0 moves the CNN's readout to the centroid of the (masked)
+    frame's foreground within ``refine`` px
     (:func:`hypejax.extractors.refine_on_foreground`); 0 keeps it. Frozen and
     hashable, so equal extractors share compiled code.
     """
@@ -147,15 +151,27 @@ class MaskedExtractor:
     masks: tuple = ()
     mask_size: tuple = (6, 11)
     refine: int = 0
+    subtract: bool = False
+
+    def view(self, params: Any, frames: jax.Array, pts: jax.Array | None) -> jax.Array:
+        """Frames [N, H, W] as the CNN's input sees them before scaling: the
+        masked objects at ``pts`` f32[N, M, 2] and the region painted over."""
+        if self.masks:
+            frames = ex.mask_objects(frames, pts, tuple(self.mask_size), params["background"])
+        return ex.paint(frames, params.get("region"), params["background"])
+
+    def inputs(self, params: Any, frames: jax.Array) -> jax.Array:
+        """The CNN's input f32[N, h, w] of painted ``frames`` (:meth:`view`)."""
+        return ex.preprocess(frames, self.config, params["background"] if self.subtract else None)
 
     def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
-        frame = jnp.asarray(obs)[None]
+        pts = None
         if self.masks:
             pts = jnp.stack(
                 [jnp.asarray(fn(params["masks"][str(i)], obs), jnp.float32) for i, fn in enumerate(self.masks)]
-            )
-            frame = ex.mask_objects(frame, pts[None], tuple(self.mask_size), params["background"])
-        pos = ex.apply_extractor(params["net"], frame, self.config)
+            )[None]
+        frame = self.view(params, jnp.asarray(obs)[None], pts)
+        pos = ex.apply_preprocessed(params["net"], self.inputs(params, frame), self.config)
         if self.refine:
             pos = ex.refine_on_foreground(frame, params["background"], pos, self.refine)
         return pos[0]
@@ -205,10 +221,11 @@ def heatmap(perception: Perception, frames: Any) -> np.ndarray:
     config = fn.config if fn.config is not None else ex.ExtractorConfig()
     params = perception.params
     if isinstance(fn, MaskedExtractor):
+        pts = None
         if fn.masks:
             pts = jnp.stack([jnp.asarray(positions(learned(m, params["masks"][str(i)]), frames))
                              for i, m in enumerate(fn.masks)], axis=1)
-            frames = ex.mask_objects(frames, pts, tuple(fn.mask_size), params["background"])
-        params = params["net"]
+        x = fn.inputs(params, fn.view(params, frames, pts))
+        return np.asarray(ex.heatmaps(params["net"], x, config), np.float32)
     return np.asarray(ex.heatmaps(params, ex.preprocess(frames, config), config), np.float32)
 

@@ -215,6 +215,14 @@ ALE_BREAKOUT = {
     "mask_size": (3, 11),
     "discovery_primitive.refine": 4,
     "discovery_object.refine": 2,
+    # Both CNNs see the foreground: the paddle is dim beside the walls (and
+    # half-hidden under the right one), the ball dimmer than the bricks. The
+    # score digits change with every point: for the ball, the pixels that
+    # are off the scene in a fifth of the frames or more (the digits, the
+    # most-hit bricks' holes) are painted over.
+    "discovery_primitive.foreground_input": True,
+    "discovery_object.foreground_input": True,
+    "discovery_object.unsteady": 0.2,
 }
 # Ball bounces are rare: the quick run's few thousand frames give ~25 of them,
 # so its n_DPGMM is below the full run's 15. CMA-ES: the same policy classes

@@ -58,6 +58,10 @@ class Dataset:
         true_pos: None, or (``truth=True``) a dict name -> float32[T, 2] of
             ground-truth (row, col) centres from ``env.true_positions``.
             TESTS AND EVALUATION ONLY: the HyPE pipeline never asks for it.
+        true_visible: None, or (``truth=True`` on an env with
+            ``true_visible(state)``) a dict name -> bool[T]: the object is
+            drawn in ``obs[t]`` (ALE's ball is not, once past the paddle).
+            Tests and evaluation only, like ``true_pos``.
         rendered: None, or (``render=True``) the env's rendered frames [T, H, W].
         choices: None, or (a policy with ``choices``, e.g. :class:`HoldOption`)
             int32[T, depth]: after step t, the option each level of the
@@ -74,6 +78,7 @@ class Dataset:
     true_pos: Any = None
     rendered: Any = None
     choices: Any = None
+    true_visible: Any = None
 
     def __len__(self) -> int:
         return int(np.shape(self.actions)[0])
@@ -184,7 +189,8 @@ def _scan_jit(env, env_params, key, num_frames, policy, pp, truth, render):
                       life_lost=jnp.asarray(info.get("life_lost", False), bool), reward=r,
                       true_pos=env.true_positions(state) if truth else None,
                       rendered=env.render(state, env_params) if render else None,
-                      choices=held)
+                      choices=held,
+                      true_visible=env.true_visible(state) if truth and hasattr(env, "true_visible") else None)
         return (obs2, state2, pc2), out
 
     _, out = jax.lax.scan(body, (obs, state, policy.init(pp, obs)), jax.random.split(key, num_frames))

@@ -167,6 +167,27 @@ def test_ram_ground_truth_matches_the_rendered_sprites(env_params):
     assert np.all(np.median(db, 0) < 0.5) and (db.max(1) < 1.0).mean() > 0.9
 
 
+def test_ball_visible_means_the_ball_is_drawn(env_params):
+    """ball_visible is False once the ball has passed the paddle, where the
+    playfield ends: the 84x84 frame then shows nothing at its RAM position;
+    where it is True the ball's pixel is lit."""
+    env, params = env_params
+    _, s = env.reset(jax.random.PRNGKey(5), params)
+    step = jax.jit(lambda k, s, a: env.step(k, s, a, params))
+    rng = np.random.default_rng(1)
+    lit, dark, a = [], [], 0
+    for t in range(1500):
+        a = int(rng.integers(4)) if t % 3 == 0 else a
+        obs, s, *_ = step(jax.random.PRNGKey(t), s, a)
+        r, c = np.clip(np.round(np.asarray(env.true_positions(s)["ball"])).astype(int), 0, 83)
+        if int(s.ram[101]) == 0:
+            continue
+        (lit if bool(env.ball_visible(s)) else dark).append(int(np.asarray(obs)[r, c]))
+    lit, dark = np.array(lit), np.array(dark)
+    assert len(dark) > 20 and len(lit) > 500
+    assert (dark <= 20).mean() > 0.95 and (lit > 20).mean() > 0.95
+
+
 def test_the_loop_runs_on_ale_frames(tmp_path):
     """experiments.breakout --env ale: random play and the paddle search run
     on ALE frames through the same stages; the result names the env and the
@@ -182,22 +203,56 @@ def test_the_loop_runs_on_ale_frames(tmp_path):
     assert res["frames"] >= 1500
 
 
-def test_the_paddle_is_found_from_the_actions_on_ale_frames(env_params):
-    """The loop's search from the actions on ALE random play: the original's
-    holds pin the paddle at a wall and reveal nothing, the hold ladder finds
-    it, and the refined readout follows the paddle's visible centre (RAM
-    truth) within 2 px on >= 90% of a recording the search never saw."""
-    from hypejax import data as hdata, loop, perception as pe, presets
+@pytest.fixture(scope="module")
+def ale_discovery(env_params):
+    """The loop's first stages on ALE random play (the quick preset with
+    presets.ALE_BREAKOUT): the search from the actions, with the hold ladder
+    when the first recording reveals nothing; and a held-out recording (RAM
+    truth) that no search sees."""
+    from hypejax import data as hdata, loop, presets
 
     env, params = env_params
     cfg = presets.overlay(presets.BREAKOUT_LOOP, dict(presets.BREAKOUT_LOOP_QUICK, **presets.ALE_BREAKOUT,
                                                       max_stages=2))
     s = loop.run("ALE-Breakout", cfg, jax.random.PRNGKey(0), verbose=False).state
-    assert s.candidate is not None and s.candidate.source == "actions"
-    assert s.holds_tried and s.hold_mean in cfg.retry_holds
     held = hdata.collect_random(env, params, jax.random.PRNGKey(1000), 1000, hold_mean=3.0)
+    return cfg, s, held
+
+
+def test_the_paddle_is_found_from_the_actions_on_ale_frames(ale_discovery):
+    """The refined readout of the object found from the actions follows the
+    paddle's visible centre (RAM truth) within 2 px on >= 90% of a recording
+    the search never saw."""
+    from hypejax import perception as pe
+
+    cfg, s, held = ale_discovery
+    assert s.candidate is not None and s.candidate.source == "actions"
+    assert s.hold(cfg) in (cfg.hold_mean,) + tuple(cfg.retry_holds)
     err = np.linalg.norm(pe.positions(s.candidate.perception, held.obs) - np.asarray(held.true_pos["paddle"]), axis=1)
     assert (err <= 2.0).mean() >= 0.9
+
+
+def test_the_ball_is_found_from_the_paddle_on_ale_frames(env_params, ale_discovery):
+    """The search from the learned paddle (masked) on more random play finds
+    the ball: within 2 px on >= 90% of the held-out frames where it is drawn,
+    past the score digits, which its painted-over region covers."""
+    import jax.numpy as jnp
+    from hypejax import discovery as disc, perception as pe, rollouts
+
+    env, params = env_params
+    cfg, s, held = ale_discovery
+    paddle = s.candidate.perception
+    more = rollouts.record(env, params, jax.random.PRNGKey(77), 3000, s.hierarchy, s.hold(cfg))
+    d = rollouts.concatenate(list(s.data) + [more])
+    pos = pe.positions(paddle, d.obs)
+    res, ball = disc.discover_masked(d.obs, jnp.asarray(pos), cfg.discovery_object, jax.random.PRNGKey(78), (paddle,),
+                                     done=jnp.asarray(d.done), mask_size=cfg.mask_size, masked_positions=[pos])
+    assert bool(res.found)
+    region = np.asarray(ball.params["region"], bool)
+    assert region[:7].any() and not region[40:75].any()  # the digits; nothing where the ball flies below the bricks
+    truth, drawn = np.asarray(held.true_pos["ball"]), np.asarray(held.true_visible["ball"])
+    err = np.linalg.norm(pe.positions(ball, held.obs) - truth, axis=1)[drawn]
+    assert drawn.sum() > 500 and (err <= 2.0).mean() >= 0.9
 
 
 def test_vmap_over_actions_from_one_state(env_params):

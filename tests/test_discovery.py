@@ -242,6 +242,44 @@ def test_discovers_ball_from_learned_paddle(paddle):
     assert bool(result.found)
 
 
+def _with_display(frames, period=30):
+    """Frames with a score-like display at the top, as bright as the ball:
+    one of two glyphs, each shown for ``period`` frames at a time."""
+    f = np.array(frames)
+    on = (np.arange(len(f)) // period) % 2 == 1
+    f[on, 1:3, 30:36] = 255
+    f[~on, 1:3, 40:46] = 255
+    return f
+
+
+def test_the_ball_is_found_past_a_display_that_changes_in_place():
+    # Every stage sees the display: the paddle is found from the actions on
+    # such frames, then the ball from it. The ball search sees the
+    # foreground, in which the display is as bright as the ball, with the
+    # pixels that are off the scene in a fifth of the frames painted over;
+    # so does the found extractor at run time, on a new recording.
+    from hypejax import perception as pe
+    env, params = envs.make("Breakout")
+    d0 = data.collect_random(env, params, jax.random.PRNGKey(0), 2000)
+    _, pad_p = dc.discover_masked(_with_display(d0.frames), d0.actions, dc.PADDLE_SEARCH, jax.random.PRNGKey(0), (),
+                                  done=d0.done, mask_size=(2, 9))
+    d = data.collect_random(env, params, jax.random.PRNGKey(5), 4000)
+    frames = _with_display(d.frames)
+    cfg = dataclasses.replace(dc.BALL_SEARCH, foreground_input=True, unsteady=0.2)
+    res, p = dc.discover_masked(frames, jnp.asarray(pe.positions(pad_p, frames)), cfg, jax.random.PRNGKey(0),
+                                (pad_p,), done=d.done, mask_size=(2, 9))
+    assert p.extractor.subtract and bool(res.found)
+    region = np.asarray(p.params["region"], bool)
+    assert region[1:3, 30:36].all() and region[1:3, 40:46].all() and region.sum() < 40
+    held = data.collect_random(env, params, jax.random.PRNGKey(6), 2000)
+    ball, tp = np.asarray(held.true_pos["ball"]), np.asarray(held.true_pos["paddle"])
+    visible = ~((np.abs(ball[:, 0] - 71.5) <= 1.5) & (np.abs(ball[:, 1] - tp[:, 1]) <= 5.5))
+    ok = _within(pe.positions(p, _with_display(held.frames)), ball)[visible]
+    print(f"\nball past a display: {ok.mean():.3f} of {visible.sum()} held-out frames within 2 px, "
+          f"F1 {float(res.f1):.3f}, region {int(region.sum())} px")
+    assert ok.mean() >= 0.90
+
+
 @pytest.mark.slow
 def test_discovers_pusher_gripper_from_frames():
     env, params = envs.make("Pusher-pixels")

@@ -201,6 +201,91 @@ def test_background_frame_is_temporal_median():
     assert bg[50, 50] == 0 and bg[5, 0] == 76
 
 
+def test_background_frame_leaves_out_an_object_that_rests_in_most_frames():
+    # A paddle pinned against a wall for 7 of 10 frames is in the plain
+    # median; left out (its box per frame), the scene behind it is empty.
+    T = 10
+    frames = np.zeros((T, 84, 84), np.uint8)
+    frames[:, 0:3, :] = 90  # a wall seen in every frame
+    pos = np.zeros((T, 2), np.float32)
+    for t in range(T):
+        c = 78 if t < 7 else 10 + 5 * t
+        frames[t, 75:78, c - 4:c + 5] = 200
+        pos[t] = (76.0, c)
+    plain = np.asarray(ex.background_frame(frames))
+    assert plain[76, 78] == 200
+    left = np.asarray(ex.background_frame(frames, leave_out=pos, size=(3, 11)))
+    assert left.dtype == np.uint8 and left[76, 78] == 0 and np.all(left[75:78] == 0)
+    assert np.all(left[0:3] == 90)
+    # [T, M, 2] positions, chunks, NaN positions (cover nothing) and float frames agree.
+    both = np.stack([pos, np.full_like(pos, np.nan)], axis=1)
+    np.testing.assert_array_equal(np.asarray(ex.background_frame(frames, 5, leave_out=both, size=(3, 11))), left)
+    f = frames.astype(np.float32) / 255.0
+    np.testing.assert_allclose(np.asarray(ex.background_frame(f, leave_out=pos, size=(3, 11))), left / 255.0, atol=1e-6)
+    # A pixel covered in every frame keeps the plain median.
+    always = np.tile(np.asarray([[76.0, 78.0]], np.float32), (T, 1))
+    assert np.asarray(ex.background_frame(frames, leave_out=always, size=(3, 11)))[76, 78] == plain[76, 78]
+    with pytest.raises(ValueError, match="leave_out"):
+        ex.background_frame(frames, leave_out=pos[:3])
+    with pytest.raises(ValueError, match="size"):
+        ex.background_frame(frames, leave_out=pos, size=(0, 3))
+
+
+def test_unsteady_pixels_are_a_display_not_a_moving_object():
+    # A counter that shows one of two glyphs for long stretches differs from
+    # the scene in many frames; a moving ball covers each pixel in few; a
+    # learned object's box (painted over) never counts.
+    rng = np.random.default_rng(0)
+    T = 400
+    frames = np.zeros((T, 84, 84), np.uint8)
+    frames[:, 60:62] = 120  # a wall, always there
+    glyph = (np.arange(T) // 25) % 2 == 1
+    frames[glyph, 2:6, 40:43] = 200
+    frames[~glyph, 2:6, 44:47] = 200
+    r, c = rng.integers(10, 55, T), rng.integers(0, 82, T)
+    for t in range(T):
+        frames[t, r[t]:r[t] + 2, c[t]:c[t] + 2] = 180  # the ball
+    paddle = np.stack([np.full(T, 75.0), np.where(np.arange(T) < 300, 78.0, 20.0)], 1).astype(np.float32)
+    for t in range(T):
+        frames[t, 75:77, int(paddle[t, 1]) - 4:int(paddle[t, 1]) + 5] = 150
+    bg = ex.background_frame(frames, leave_out=paddle, size=(3, 11))
+    reg = ex.unsteady_pixels(frames, paddle, (3, 11), bg, 0.2)
+    assert reg.dtype == bool and reg.shape == (84, 84)
+    assert reg[2:6, 40:43].all() and reg[2:6, 44:47].all()
+    assert reg.sum() == 24  # nothing else: not the ball's pixels, the wall or the paddle's box
+    # The same with float frames and in chunks.
+    np.testing.assert_array_equal(ex.unsteady_pixels(frames.astype(np.float32) / 255, paddle, (3, 11),
+                                                     np.asarray(bg, np.float32) / 255, 0.2, chunk=64), reg)
+    # Painted over, the display is the scene; the CNN's foreground input is 0 there.
+    x = ex.preprocess_masked(frames, paddle, (3, 11), bg, ex.ExtractorConfig(), subtract=True, region=reg)
+    assert float(jnp.abs(x[:, 2:6, 40:47]).max()) == 0.0
+    ball = np.asarray(x[np.arange(T), r, c])
+    assert np.all(ball > 0.6)  # (180 - 0) / 255
+    with pytest.raises(ValueError, match="fraction"):
+        ex.unsteady_pixels(frames, paddle, (3, 11), bg, 0.0)
+    with pytest.raises(ValueError, match="background"):
+        ex.unsteady_pixels(frames, paddle, (3, 11), 0.0, 0.2)
+    with pytest.raises(ValueError, match="region"):
+        ex.preprocess_masked(frames, paddle, (3, 11), bg, region=np.zeros((8, 8), bool))
+
+
+def test_preprocess_subtracts_a_background():
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (4, 84, 84)).astype(np.uint8)
+    bg = frames[0]
+    for cfg in (ex.ExtractorConfig(), ex.ExtractorConfig(pool=2)):
+        x = np.asarray(ex.preprocess(frames, cfg, subtract=bg))
+        assert np.all(x[0] == 0.0)
+        want = (frames.astype(np.float32) - bg.astype(np.float32)) / 255.0
+        if cfg.pool > 1:
+            want = want.reshape(4, 42, 2, 42, 2).max(axis=(2, 4))
+        np.testing.assert_allclose(x, want, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(ex.preprocess(frames.astype(np.float32) / 255, cfg, subtract=bg / 255.0)),
+                                   x, atol=1e-6)
+    with pytest.raises(ValueError, match="subtract"):
+        ex.preprocess(frames, subtract=np.zeros((4, 4)))
+
+
 def test_chunked_masking_and_median_equal_the_whole_array_ones():
     # Long recordings are masked, pooled and medianed in chunks so that they
     # are never copied whole; the chunks change nothing, for numpy and JAX,
