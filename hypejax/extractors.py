@@ -487,7 +487,8 @@ def background_frame(
 
     The static part of the scene (walls, most blocks) estimated from pixels
     only; :func:`mask_objects` paints learned objects over with it. Computed
-    ``rows_per_chunk`` image rows at a time, so that a long recording (e.g.
+    ``rows_per_chunk`` image rows at a time (fewer for a long recording: a
+    chunk's float copy stays under ~256 MB), so that a long recording (e.g.
     200k frames, 5.6 GB as float32) is not copied whole for the sort.
 
     ``leave_out``: optional f32[T, M, 2] (or [T, 2]) positions of learned
@@ -500,7 +501,9 @@ def background_frame(
     """
     frames = frames_view(frames)
     dtype = jnp.dtype(frames.dtype)
-    T, H = frames.shape[0], frames.shape[1]
+    T, H, W = frames.shape
+    # A chunk's float copy stays under ~256 MB however long the recording.
+    rows_per_chunk = max(1, min(int(rows_per_chunk), (1 << 28) // (4 * T * W)))
     if leave_out is None:
         parts = [_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk])) for r in range(0, H, rows_per_chunk)]
     else:
