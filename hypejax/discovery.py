@@ -127,7 +127,8 @@ class DiscoveryConfig:
             an object that never moves (the pusher's target), which motion
             cannot reveal. F1 then counts every valid frame.
         min_foreground: a found extractor must read out on an object (a
-            pixel off the background within 1 px, :func:`foreground_fraction`)
+            pixel off the background inside the mask box about its readout,
+            :func:`foreground_fraction`)
             in at least this fraction of the valid frames, else it is not
             taken (0 = no test). An object that rests may be part of the
             background: searches with given changes use 0.
@@ -873,15 +874,16 @@ def foreground_fraction(
     frames: Any,
     background: Any,
     valid: Any = None,
-    radius: int = 1,
+    radius: int | tuple[int, int] = 1,
     tol: float = 2.0 / 255.0,
     moving: float | None = 0.5,
     chunk: int = 8192,
 ) -> float:
     """The fraction of (valid) frames in which an extractor reads out on an
-    object: some pixel within ``radius`` px (a (2r+1)^2 box) of the rounded
-    readout differs from the background by more than ``tol`` (in [0, 1]
-    intensity units; integer frames are divided by 255).
+    object: some pixel within ``radius`` px (a (2r+1)^2 box; (rows, cols)
+    for a rectangle) of the rounded readout differs from the background by
+    more than ``tol`` (in [0, 1] intensity units; integer frames are divided
+    by 255).
 
     Eq. (1)'s F1 cannot see a constant offset: an extractor whose readout
     follows the paddle 4 px above it scores as well as one on it. Its readout
@@ -905,17 +907,20 @@ def foreground_fraction(
     traj = np.asarray(trajectory, np.float64)
     if traj.shape != (T, 2):
         raise ValueError(f"trajectory must have shape [T={T}, 2], got {traj.shape}")
+    rh, rw = (radius, radius) if isinstance(radius, (int, np.integer)) else tuple(radius)
+    if not all(isinstance(r, (int, np.integer)) and r >= 0 for r in (rh, rw)):
+        raise ValueError(f"radius must be an int >= 0 or a pair of them (px), got {radius!r}")
     scale = 1.0 / 255.0 if np.issubdtype(np.dtype(frames.dtype), np.integer) else 1.0
     bg = np.asarray(background, np.float32) * scale
-    off = np.arange(-radius, radius + 1)
+    off_r, off_c = np.arange(-rh, rh + 1), np.arange(-rw, rw + 1)
     ok = np.isfinite(traj).all(axis=1)
     traj = np.where(ok[:, None], traj, 0.0)
     cen = np.floor(traj + 0.5).astype(np.int64)
     on = np.zeros(T, bool)
     for t in range(0, T, chunk):
         n = min(chunk, T - t)
-        rr = np.clip(cen[t:t + n, 0, None] + off, 0, H - 1)
-        cc = np.clip(cen[t:t + n, 1, None] + off, 0, W - 1)
+        rr = np.clip(cen[t:t + n, 0, None] + off_r, 0, H - 1)
+        cc = np.clip(cen[t:t + n, 1, None] + off_c, 0, W - 1)
         block = np.asarray(frames[t:t + n], np.float32) * scale
         patch = block[np.arange(n)[:, None, None], rr[:, :, None], cc[:, None, :]]
         on[t:t + n] = (np.abs(patch - bg[rr[:, :, None], cc[:, None, :]]) > tol).any(axis=(1, 2))

@@ -307,7 +307,11 @@ def _discover_pixels(cfg, s, src_p, data, key) -> dict:
                                   mask_size=cfg.mask_size, masked_positions=pos)
     found, extra = bool(res.found), {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}
     if found and dconf.min_foreground > 0:
-        on = disc.foreground_fraction(res.trajectory, data.obs, p.params["background"], rollouts.valid_steps(data.done))
+        # The box that would be painted over as the object must hold some of
+        # it: a hollow sprite (the pusher's gripper) has no foreground at its centre.
+        half = tuple(max((int(m) - 1) // 2, 1) for m in cfg.mask_size)
+        on = disc.foreground_fraction(res.trajectory, data.obs, p.params["background"], rollouts.valid_steps(data.done),
+                                      radius=half)
         extra["on_foreground"] = round(on, 4) if np.isfinite(on) else None
         if on < dconf.min_foreground:  # NaN (a readout that never moves) is not judged
             found = False

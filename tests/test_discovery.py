@@ -441,6 +441,20 @@ def test_foreground_fraction_sees_a_readout_beside_its_object():
     # (the step back to its resting place, t = 16, lands on the median's copy)
     assert dc.foreground_fraction(track, rest, med) == 6 / 7
     assert dc.foreground_fraction(track, rest, med, moving=None) < 0.2
+    # A hollow sprite (the pusher's gripper, an 8-px outline) has no
+    # foreground at its centre: the box the loop would paint over (its mask,
+    # half-sizes (5, 5) for 11x11) holds the outline; 1 px about the centre does not.
+    hollow = np.repeat(np.zeros((84, 84), np.uint8)[None], T, axis=0)
+    centre = np.stack([np.full(T, 40.0), 20.0 + np.arange(T)], axis=1)
+    for t, (r, c) in enumerate(centre.astype(int)):
+        hollow[t, r - 4:r + 4, c - 4:c + 4] = 85
+        hollow[t, r - 3:r + 3, c - 3:c + 3] = 0
+    still = np.zeros((84, 84), np.uint8)
+    assert dc.foreground_fraction(centre, hollow, still) == 0.0
+    assert dc.foreground_fraction(centre, hollow, still, radius=(5, 5)) == 1.0
+    assert dc.foreground_fraction(centre + [6.0, 0.0], hollow, still, radius=(1, 5)) == 0.0
+    with pytest.raises(ValueError, match="radius"):
+        dc.foreground_fraction(centre, hollow, still, radius=(1, -1))
     with pytest.raises(ValueError, match="trajectory"):
         dc.foreground_fraction(on[:3], frames, bg)
 
