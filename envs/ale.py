@@ -450,7 +450,8 @@ class ALEBreakout(Environment[EnvState, EnvParams]):
     def true_visible(self, state: EnvState) -> dict[str, jax.Array]:
         """Whether each object of ``true_positions`` is drawn (bool): the
         paddle always, the ball while ``ball_visible``. Evaluation only."""
-        return {"paddle": jnp.ones_like(self.ball_visible(state)), "ball": self.ball_visible(state)}
+        ball = self.ball_visible(state)
+        return {"paddle": jnp.ones_like(ball), "ball": ball}
 
     def ball_visible(self, state: EnvState) -> jax.Array:
         """bool: a ball is drawn: in play (RAM ball y > 0) and not yet past

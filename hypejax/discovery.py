@@ -910,7 +910,7 @@ def foreground_fraction(
     rh, rw = (radius, radius) if isinstance(radius, (int, np.integer)) else tuple(radius)
     if not all(isinstance(r, (int, np.integer)) and r >= 0 for r in (rh, rw)):
         raise ValueError(f"radius must be an int >= 0 or a pair of them (px), got {radius!r}")
-    scale = 1.0 / 255.0 if np.issubdtype(np.dtype(frames.dtype), np.integer) else 1.0
+    scale = ex.pixel_scale(frames.dtype)
     bg = np.asarray(background, np.float32) * scale
     off_r, off_c = np.arange(-rh, rh + 1), np.arange(-rw, rw + 1)
     ok = np.isfinite(traj).all(axis=1)

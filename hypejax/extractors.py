@@ -72,6 +72,7 @@ __all__ = [
     "preprocess_masked",
     "paint",
     "unsteady_pixels",
+    "pixel_scale",
     "frames_view",
     "READOUTS",
 ]
@@ -293,10 +294,16 @@ def check_frames(frames: Any, name: str = "frames") -> jax.Array:
     return jnp.asarray(frames_view(frames, name))
 
 
+def pixel_scale(dtype: Any) -> float:
+    """The factor that brings frames of ``dtype`` to [0, 1] intensity units:
+    1/255 for integer pixels, 1 for float frames (taken as already scaled)."""
+    return 1.0 / 255.0 if jnp.issubdtype(dtype, jnp.integer) else 1.0
+
+
 def _input_scale(dtype: Any, config: ExtractorConfig) -> float:
     if config.input_scale is not None:
         return float(config.input_scale)
-    return 1.0 / 255.0 if jnp.issubdtype(dtype, jnp.integer) else 1.0
+    return pixel_scale(dtype)
 
 
 def preprocess(
@@ -408,8 +415,8 @@ def refine_on_foreground(
         f32[N, 2] refined (row, col) px.
     """
     frames = check_frames(frames)
-    scale = 1.0 / 255.0 if jnp.issubdtype(frames.dtype, jnp.integer) else 1.0
-    fg = jnp.maximum(jnp.abs(frames.astype(jnp.float32) - jnp.asarray(background, jnp.float32)) * scale - tol, 0.0)
+    fg = jnp.maximum(jnp.abs(frames.astype(jnp.float32) - jnp.asarray(background, jnp.float32))
+                     * pixel_scale(frames.dtype) - tol, 0.0)
     R = int(radius)
     _, H, W = fg.shape
     P = R + 1
@@ -507,14 +514,8 @@ def background_frame(
     if leave_out is None:
         parts = [_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk])) for r in range(0, H, rows_per_chunk)]
     else:
-        pos = np.asarray(leave_out, np.float32)
-        pos = pos[:, None, :] if pos.ndim == 2 else pos
-        if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
-            raise ValueError(f"leave_out must have shape [T={T}, M, 2], got {pos.shape}")
-        size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
-        if len(size) != 2 or min(size) < 1:
-            raise ValueError(f"size must be a positive int or (height, width), got {size!r}")
-        pos = jnp.asarray(pos)
+        pos = jnp.asarray(_object_positions(leave_out, T, "leave_out"))
+        size = _box_size(size)
         parts = [_median_rows_left_out(jnp.asarray(frames[:, r:r + rows_per_chunk]), pos, jnp.int32(r), size)
                  for r in range(0, H, rows_per_chunk)]
     med = jnp.concatenate(parts, axis=0)
@@ -529,13 +530,8 @@ def _median_rows(frames: jax.Array) -> jax.Array:
 @partial(jax.jit, static_argnames=("size",))
 def _median_rows_left_out(frames: jax.Array, positions: jax.Array, row0: jax.Array, size: tuple[int, int]) -> jax.Array:
     _, R, W = frames.shape
-    sh, sw = size
     rows = row0.astype(jnp.float32) + jnp.arange(R, dtype=jnp.float32)
-    cols = jnp.arange(W, dtype=jnp.float32)
-    # The box test of mask_objects (NaN compares False: covers nothing).
-    dr = jnp.abs(rows[None, None, :] - positions[..., 0:1]) <= (sh - 1) / 2.0 + 0.25
-    dc = jnp.abs(cols[None, None, :] - positions[..., 1:2]) <= (sw - 1) / 2.0 + 0.25
-    covered = jnp.any(dr[:, :, :, None] & dc[:, :, None, :], axis=1)  # [T, R, W]
+    covered = _covered(positions, rows, jnp.arange(W, dtype=jnp.float32), size)  # [T, R, W]
     x = frames.astype(jnp.float32)
     left = jnp.nanmedian(jnp.where(covered, jnp.nan, x), axis=0)
     return jnp.where(jnp.all(covered, axis=0), jnp.median(x, axis=0), left)
@@ -577,16 +573,12 @@ def preprocess_masked(
     the masked frame minus ``background`` (:func:`preprocess`)."""
     frames = frames_view(frames)
     T = frames.shape[0]
-    pos = np.asarray(positions, np.float32)
-    if pos.ndim == 2:
-        pos = pos[:, None, :]
-    if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
-        raise ValueError(f"positions must have shape [T={T}, M, 2], got {pos.shape}")
+    pos = _object_positions(positions, T)
     bg = jnp.asarray(background)
     if (subtract or region is not None) and bg.shape != tuple(frames.shape[1:]):
         raise ValueError(f"subtract and region need an [H, W] background image, got shape {bg.shape}")
     reg = None if region is None else _check_region(region, frames.shape[1:])
-    size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
+    size = _box_size(size)
     return jnp.concatenate([_preprocess_masked_jit(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]),
                                                    size, bg, config, bool(subtract), reg)
                             for t in range(0, T, chunk)], axis=0)
@@ -596,6 +588,47 @@ def preprocess_masked(
 def _preprocess_masked_jit(frames, positions, size, background, config, subtract=False, region=None):
     return preprocess(paint(mask_objects(frames, positions, size, background), region, background), config,
                       background if subtract else None)
+
+
+def _box_size(size: Any) -> tuple[int, int]:
+    """(height, width) px of an object box: a positive int (a square) or a pair."""
+    if isinstance(size, (int, np.integer)):
+        size = (int(size), int(size))
+    if len(size) != 2 or min(size) < 1:
+        raise ValueError(f"size must be a positive int or (height, width), got {size!r}")
+    return tuple(int(v) for v in size)
+
+
+def _object_positions(positions: Any, T: int, name: str = "positions") -> np.ndarray:
+    """f32[T, M, 2] positions of M objects per frame (f32[T, 2] is one object)."""
+    pos = np.asarray(positions, np.float32)
+    pos = pos[:, None, :] if pos.ndim == 2 else pos
+    if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
+        raise ValueError(f"{name} must have shape [T={T}, M, 2], got {pos.shape}")
+    return pos
+
+
+def _covered(positions: jax.Array, rows: jax.Array, cols: jax.Array, size: tuple[int, int]) -> jax.Array:
+    """bool[T, R, C]: pixel (rows[r], cols[c]) lies in some object's box.
+
+    The box of sh x sw pixels is centred on the position: pixel k is inside
+    when |k - centre| <= (s - 1) / 2 (+ 0.25 slack so a half-pixel centre
+    gets s px). ``positions`` f32[T, M, 2]; NaN compares False: covers nothing.
+    """
+    sh, sw = size
+    dr = jnp.abs(rows[None, None, :] - positions[..., 0:1]) <= (sh - 1) / 2.0 + 0.25
+    dc = jnp.abs(cols[None, None, :] - positions[..., 1:2]) <= (sw - 1) / 2.0 + 0.25
+    return jnp.any(dr[:, :, :, None] & dc[:, :, None, :], axis=1)
+
+
+def _fill(frames: jax.Array, where: jax.Array, background: Any) -> jax.Array:
+    """``frames`` [T, H, W] with ``background`` ([H, W] or a scalar) where
+    ``where`` (bool, broadcast to [T, H, W]) holds; same dtype."""
+    bg = jnp.broadcast_to(jnp.asarray(background, jnp.float32), frames.shape[1:])
+    out = jnp.where(where, bg[None], frames.astype(jnp.float32))
+    if jnp.issubdtype(frames.dtype, jnp.integer):
+        out = jnp.round(out)
+    return out.astype(frames.dtype)
 
 
 def _check_region(region: Any, shape: tuple) -> jax.Array:
@@ -610,12 +643,7 @@ def paint(frames: jax.Array, region: Any, background: Any) -> jax.Array:
     None: nothing) replaced by ``background`` ([H, W] or a scalar); same dtype."""
     if region is None:
         return frames
-    reg = jnp.asarray(region).astype(bool)
-    bg = jnp.broadcast_to(jnp.asarray(background, jnp.float32), reg.shape)
-    out = jnp.where(reg[None], bg[None], frames.astype(jnp.float32))
-    if jnp.issubdtype(frames.dtype, jnp.integer):
-        out = jnp.round(out)
-    return out.astype(frames.dtype)
+    return _fill(frames, jnp.asarray(region).astype(bool)[None], background)
 
 
 def unsteady_pixels(
@@ -640,19 +668,15 @@ def unsteady_pixels(
     T, H, W = frames.shape
     if not (0 < fraction <= 1):
         raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
-    pos = np.asarray(positions, np.float32)
-    pos = pos[:, None, :] if pos.ndim == 2 else pos
-    if pos.ndim != 3 or pos.shape[0] != T or pos.shape[2] != 2:
-        raise ValueError(f"positions must have shape [T={T}, M, 2], got {pos.shape}")
+    pos = _object_positions(positions, T)
     bg = jnp.asarray(background)
     if bg.shape != (H, W):
         raise ValueError(f"background must be an [H, W] = {(H, W)} image, got shape {bg.shape}")
-    size = (int(size), int(size)) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
-    scale = 255.0 if jnp.issubdtype(frames.dtype, jnp.integer) else 1.0
+    size = _box_size(size)
     count = np.zeros((H, W), np.int64)
     for t in range(0, T, chunk):
         count += np.asarray(_count_off(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]), size, bg,
-                                       jnp.float32(tol * scale)))
+                                       jnp.float32(tol / pixel_scale(frames.dtype))))
     return count >= fraction * T
 
 
@@ -696,20 +720,5 @@ def mask_objects(
     T, H, W = frames.shape
     if positions.ndim != 3 or positions.shape[0] != T or positions.shape[2] != 2:
         raise ValueError(f"positions must have shape [T={T}, M, 2], got {positions.shape}")
-    if isinstance(size, (int, np.integer)):
-        size = (int(size), int(size))
-    if len(size) != 2 or min(size) < 1:
-        raise ValueError(f"size must be a positive int or (height, width), got {size!r}")
-    sh, sw = size
-    bg = jnp.broadcast_to(jnp.asarray(background, jnp.float32), (H, W))
-    rows = jnp.arange(H, dtype=jnp.float32)
-    cols = jnp.arange(W, dtype=jnp.float32)
-    # Box of sh x sw pixels centred on the position: pixel k is inside when
-    # |k - centre| <= (s - 1) / 2 (+ 0.5 slack so a half-pixel centre gets s px).
-    dr = jnp.abs(rows[None, None, :] - positions[..., 0:1]) <= (sh - 1) / 2.0 + 0.25
-    dc = jnp.abs(cols[None, None, :] - positions[..., 1:2]) <= (sw - 1) / 2.0 + 0.25
-    box = jnp.any(dr[:, :, :, None] & dc[:, :, None, :], axis=1)  # [T, H, W]
-    out = jnp.where(box, bg[None], frames.astype(jnp.float32))
-    if jnp.issubdtype(frames.dtype, jnp.integer):
-        out = jnp.round(out)
-    return out.astype(frames.dtype)
+    box = _covered(positions, jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), _box_size(size))
+    return _fill(frames, box, background)
