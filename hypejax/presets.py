@@ -223,6 +223,17 @@ ALE_BREAKOUT = {
     "discovery_primitive.foreground_input": True,
     "discovery_object.foreground_input": True,
     "discovery_object.unsteady": 0.2,
+    # The paddle's speeds (lag 1: -12, 0, +12 px/step) come from ~70
+    # interactions on the quick preset's D, too few for the DP-GMM's default
+    # prior (every cluster as wide as all the points) to keep them apart.
+    "proposal.0.prior_std": 1.0,
+    "proposal.1.prior_std": 1.0,
+    # A speed held across a field crossed in ~6 steps is reached on 15-55%
+    # of the steps by the learned options, 5-25% by random ones: the quick
+    # overlay's 4 x 100 measuring steps (over 3 options) decided Eq. (8) by
+    # noise. 8 x 200 is the full preset's.
+    "evaluation.0.eval_envs": 8,
+    "evaluation.0.eval_steps": 200,
 }
 # Ball bounces are rare: the quick run's few thousand frames give ~25 of them,
 # so its n_DPGMM is below the full run's 15. CMA-ES: the same policy classes

@@ -10,6 +10,12 @@ termination set of option k is (Eq. 5)
 
     beta_k = {(s, s') : || phi_tar(s') - phi_tar(s) - p_k || <= eps_k}.
 
+An abstract source (primitive actions) may be answered late: the displacement
+is then taken ``lag`` steps after the action changed, the lag at which the new
+action explains the most of its variance (:func:`response_lag`; lag 0, the
+paper's, wherever the answer is immediate). The termination test stays a
+one-step displacement.
+
 Index convention (shared with the changepoint and interaction modules):
 transition ``t`` is ``x[t] -> x[t+1]``; ``c[t]`` / ``e[t]`` refer to it, so the
 last entry of a length-T vector has no displacement and is ignored.
@@ -106,6 +112,13 @@ class ProposalConfig:
       eps_prox: proximity threshold (pixels, Eq. 2) used only when
         ``eligible`` is not given.
       max_iter: variational EM iterations of the DP-GMM.
+      prior_std: the DP-GMM's prior cluster width (same units as the
+        displacements; its covariance prior is prior_std^2 per dimension).
+        None: scikit-learn's default, the covariance of all the points, a
+        prior that every cluster is as wide as the whole set: with few points
+        the partition then swings between seeds and can merge clusters far
+        apart (ALE's paddle speeds, -12, 0 and +12 px/step from 73 points,
+        into one cluster on some seeds).
       weight_concentration_prior: the DP concentration gamma (None: sklearn's
         default 1 / n_components).
       max_hypotheses: keep only this many of the kept clusters, the first
@@ -116,6 +129,15 @@ class ProposalConfig:
         fulfils (the ball's bounces off the paddle, (-1|-2, +-1) px, in one
         cluster at (-1.4, 0.1) capped to 0.7 px by a neighbour). The paper's Breakout ended with one ball
         option, "bounce off the paddle", because bounces were too rare to split.
+      max_lag: abstract sources (``actions`` given to :func:`propose`): the
+        hypotheses are the target's displacements ``lag`` steps after the
+        action changed, ``lag`` in 0..max_lag the one at which the new action
+        explains the largest share of their variance (R^2,
+        :func:`response_lag`). An object that answers an input over more than
+        one step (ALE's paddle: half speed on the first, full speed on the
+        second) would otherwise be hypothesised at its transitions, speeds a
+        held action passes through once. 0 = the paper's same-step
+        displacement. Object sources always use lag 0.
       rank: order of the hypotheses: ``"count"`` (most correlated
         interactions first) or ``"lift"``: how much more often the target's
         motion changes into p_k near the source than away from it,
@@ -132,8 +154,10 @@ class ProposalConfig:
     disjoint: bool = True
     eps_prox: float = 8.0
     max_iter: int = 500
+    prior_std: float | None = None
     weight_concentration_prior: float | None = None
     max_hypotheses: int | None = None
+    max_lag: int = 3
     rank: str = "count"
 
     def __post_init__(self):
@@ -143,10 +167,14 @@ class ProposalConfig:
             not isinstance(self.max_hypotheses, (int, np.integer)) or self.max_hypotheses < 1
         ):
             raise ValueError(f"max_hypotheses must be None or an int >= 1, got {self.max_hypotheses!r}")
+        if not isinstance(self.max_lag, (int, np.integer)) or self.max_lag < 0:
+            raise ValueError(f"max_lag must be an int >= 0 (steps), got {self.max_lag!r}")
         if self.n_components < 1:
             raise ValueError(f"n_components must be >= 1, got {self.n_components}")
         if self.min_count < 1:
             raise ValueError(f"min_count must be >= 1, got {self.min_count}")
+        if self.prior_std is not None and not (np.isfinite(self.prior_std) and self.prior_std > 0):
+            raise ValueError(f"ProposalConfig.prior_std must be None or a finite number > 0, got {self.prior_std!r}")
         for name in ("eps_scale", "eps_floor"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -236,6 +264,7 @@ def _cluster(
             weight_concentration_prior_type="dirichlet_process",
             weight_concentration_prior=config.weight_concentration_prior,
             covariance_type="diag",
+            covariance_prior=None if config.prior_std is None else np.full(dim, float(config.prior_std) ** 2),
             max_iter=config.max_iter,
             random_state=seed,
         )
@@ -276,10 +305,37 @@ def _hypotheses(means: np.ndarray, var: np.ndarray, counts: np.ndarray, config: 
     )
 
 
+def lagged_interactions(changepoints: Any, eligible: Any, lag: int = 0, valid: Any | None = None) -> np.ndarray:
+    """int[N] the transitions t of correlated interactions seen ``lag`` steps
+    late: e[t], a changepoint among c[t..t+lag], transitions t..t+lag valid
+    (motions; default all), no other eligible time in t+1..t+lag, and
+    t + lag < T - 1. With ``lag`` 0: c[t] & e[t] (the paper's CI)."""
+    e = np.asarray(eligible)
+    if e.ndim != 1:
+        raise ValueError(f"eligible must have shape [T], got {e.shape}")
+    t_len = e.shape[0]
+    e = _as_mask(e, "eligible", t_len)
+    c = _as_mask(changepoints, "changepoints", t_len)
+    v = np.ones(t_len, bool) if valid is None else _as_mask(valid, "valid", t_len)
+    if not isinstance(lag, (int, np.integer)) or lag < 0:
+        raise ValueError(f"lag must be an int >= 0 (steps), got {lag!r}")
+    idx = np.flatnonzero(e)
+    idx = idx[idx + lag < t_len - 1]
+    changed = np.zeros(len(idx), bool)
+    ok = np.ones(len(idx), bool)
+    for j in range(lag + 1):
+        changed |= c[idx + j]
+        ok &= v[idx + j]
+        if j:
+            ok &= ~e[idx + j]
+    return idx[changed & ok]
+
+
 def correlated_displacements(
-    target: Any, changepoints: Any, eligible: Any
+    target: Any, changepoints: Any, eligible: Any, lag: int = 0, valid: Any | None = None
 ) -> np.ndarray:
-    """Displacements target[t+1] - target[t] at t with c[t] & e[t]: float[N, 2].
+    """Displacements target[t+lag+1] - target[t+lag] at the correlated
+    interactions t of :func:`lagged_interactions`: float[N, 2].
 
     ``target`` float[T, 2]; ``changepoints``, ``eligible`` bool[T]. The last
     transition index T-1 has no successor and is ignored.
@@ -288,8 +344,38 @@ def correlated_displacements(
     t = tar.shape[0]
     c = _as_mask(changepoints, "changepoints", t)
     e = _as_mask(eligible, "eligible", t)
-    ci = np.flatnonzero((c & e)[: max(t - 1, 0)])
+    ci = lagged_interactions(c, e, lag, valid) + lag
     return tar[ci + 1] - tar[ci]
+
+
+def response_lag(target: Any, changepoints: Any, eligible: Any, actions: Any, max_lag: int,
+                 valid: Any | None = None, min_count: int = 2) -> tuple[int, tuple[float, ...]]:
+    """The lag (steps) at which a new action best predicts the target's
+    displacement: ``(lag, r2)``, ``r2`` float per lag 0..max_lag (NaN with
+    fewer than ``min_count`` interactions), ties to the smaller lag.
+
+    R^2 of lag l = 1 - sum_a ||d - mean_a||^2 / sum ||d - mean||^2 over the
+    displacements d of :func:`correlated_displacements` at lag l, grouped by
+    the action a[t] taken at the interaction: the share of their variance
+    that the source's choice explains. ``actions`` int[T].
+    """
+    tar = _as_traj(target, "target")
+    t_len = tar.shape[0]
+    a = np.asarray(actions)
+    if a.shape != (t_len,):
+        raise ValueError(f"actions must have shape ({t_len},), got {a.shape}")
+    r2 = []
+    for lag in range(int(max_lag) + 1):
+        ci = lagged_interactions(changepoints, eligible, lag, valid)
+        if len(ci) < max(min_count, 2):
+            r2.append(float("nan"))
+            continue
+        d = tar[ci + lag + 1] - tar[ci + lag]
+        total = float(((d - d.mean(0)) ** 2).sum())
+        within = sum(float(((d[a[ci] == k] - d[a[ci] == k].mean(0)) ** 2).sum()) for k in np.unique(a[ci]))
+        r2.append(1.0 - within / total if total > 0 else 0.0)
+    scores = np.nan_to_num(np.asarray(r2, np.float64), nan=-np.inf)
+    return int(np.argmax(scores)) if np.isfinite(scores).any() else 0, tuple(r2)
 
 
 def propose(
@@ -300,6 +386,7 @@ def propose(
     config: ProposalConfig = ProposalConfig(),
     seed: int = 0,
     valid: Any | None = None,
+    actions: Any | None = None,
 ) -> Hypotheses:
     """Propose hypotheses p_k about how ``source`` moves ``target`` (Eq. 5).
 
@@ -316,7 +403,12 @@ def propose(
       seed: random_state of the DP-GMM; equal seeds give equal hypotheses.
       valid: optional bool[T], transitions that are motions (for
         ``rank="lift"``: the changepoints away from the source it compares
-        with; default all).
+        with; for a lag: the steps between the interaction and the
+        displacement; default all).
+      actions: int[T], an abstract source's actions: the displacement is
+        taken ``lag`` steps after the action changed, the lag chosen by
+        :func:`response_lag` up to ``config.max_lag`` (diagnostics ``lag``,
+        ``lag_r2``); None (an object source): the same step.
 
     Returns:
       :class:`Hypotheses` with K >= 0; when K = 0 ``reason`` says why (no
@@ -340,9 +432,15 @@ def propose(
             raise ValueError(
                 f"source {src.shape} and target {tar.shape} must have the same shape"
             )
-    disp = correlated_displacements(tar, changepoints, eligible)
+    lag, r2 = 0, ()
+    if actions is not None and config.max_lag > 0:
+        lag, r2 = response_lag(tar, changepoints, eligible, actions, config.max_lag, valid, config.min_count)
+    disp = correlated_displacements(tar, changepoints, eligible, lag, valid if lag else None)
     hyps, var = _cluster(disp, config, seed)
     diag = hyps.diag()
+    if r2:
+        diag["lag"] = lag
+        diag["lag_r2"] = tuple(None if np.isnan(x) else round(float(x), 3) for x in r2)
     diag["num_changepoints"] = int(np.asarray(changepoints).sum())
     diag["num_eligible"] = int(np.asarray(eligible).sum())
     if hyps.num and (config.rank == "lift" or config.max_hypotheses is not None):
@@ -351,7 +449,7 @@ def propose(
             t = tar.shape[0]
             v = np.ones(t, bool) if valid is None else _as_mask(valid, "valid", t)
             far = _as_mask(changepoints, "changepoints", t) & ~_as_mask(eligible, "eligible", t) & v
-            away = correlated_displacements(tar, far, np.ones(t, bool))
+            away = correlated_displacements(tar, far, np.ones(t, bool), lag, v if lag else None)
             inside = lambda d: np.linalg.norm(d[:, None, :] - means[None], axis=-1) <= eps[None]
             n_in, n_out = len(disp), len(away)
             lift = ((inside(disp).sum(0) + 1) / (n_in + 1)) / ((inside(away).sum(0) + 1) / (n_out + 1))

@@ -367,7 +367,8 @@ def propose(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Even
     if cfg.null_tol > 0 and not src_p.abstract:
         e = e & (step >= cfg.null_tol)
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-    hyps = prop.propose(None, tar, c, e, cfg.proposal_for(s.hierarchy.depth + 1), seed, valid=motion)
+    hyps = prop.propose(None, tar, c, e, cfg.proposal_for(s.hierarchy.depth + 1), seed, valid=motion,
+                        actions=data.actions if src_p.abstract else None)
     if cfg.null_tol > 0 and not src_p.abstract and hyps.num:
         hyps = prop.drop_null(hyps, cfg.null_tol)
     out.log("proposal", source=src_name, target=cand.name, num=hyps.num, means=_rounded(hyps.means, 3),

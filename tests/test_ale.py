@@ -232,6 +232,24 @@ def test_the_paddle_is_found_from_the_actions_on_ale_frames(ale_discovery):
     assert (err <= 2.0).mean() >= 0.9
 
 
+def test_the_paddle_hypotheses_are_its_held_speeds(env_params, ale_discovery):
+    """ALE's paddle answers a new action at half speed, then at ~12 px/step:
+    Eq. (5) at the action change would hypothesise the transitions. The
+    proposal takes the displacement one step later (the lag the new action
+    explains best) and finds the speeds a held action keeps: right, stay, left."""
+    from hypejax import stages
+
+    env, params = env_params
+    cfg, s, _ = ale_discovery
+    s2, out = stages.propose(stages.Context(env, params, cfg), s, jax.random.PRNGKey(2))
+    prop_log = [f for e, f in out if e == "proposal"][0]
+    assert prop_log["diagnostics"]["lag"] == 1
+    r2 = prop_log["diagnostics"]["lag_r2"]
+    assert r2[1] > r2[0] + 0.1
+    cols = np.sort(np.asarray(s2.candidate.hypotheses.means)[:, 1])
+    assert len(cols) == 3 and cols[0] <= -8.0 and abs(cols[1]) <= 1.0 and cols[2] >= 8.0
+
+
 def test_the_ball_is_found_from_the_paddle_on_ale_frames(env_params, ale_discovery):
     """The search from the learned paddle (masked) on more random play finds
     the ball: within 2 px on >= 90% of the held-out frames where it is drawn,

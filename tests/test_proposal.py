@@ -14,7 +14,9 @@ from hypejax.proposal import (
     RewardProposalConfig,
     cluster_displacements,
     correlated_displacements,
+    lagged_interactions,
     propose,
+    response_lag,
     propose_reward,
     reward_changepoints,
 )
@@ -296,3 +298,83 @@ def test_truncated_hypotheses_tolerances_cover_their_own_points():
     own = np.asarray(pts[:48], np.float64)
     assert np.all(np.linalg.norm(own - m, axis=1) <= eps), (m, eps)
     assert float(capped_all.eps[0]) < eps  # the cap against the neighbour was what hid them
+
+
+def _held_actions(rng, t, hold=8):
+    """int[T] random actions in {0 stay, 1 right, 2 left}, each held ~hold steps."""
+    a, cur = [], 0
+    while len(a) < t:
+        cur = int(rng.choice([k for k in range(3) if k != cur]))
+        a += [cur] * int(rng.integers(hold // 2, 2 * hold))
+    return np.asarray(a[:t], np.int32)
+
+
+def _answer(actions, late):
+    """Columns of an object moved by ``actions`` at 4 px/step (0, +4, -4);
+    ``late``: the first step after a change moves at the mean of the old and
+    the new speed, as ALE's paddle does. Returns (target f32[T, 2], c, e)."""
+    speed = np.array([0.0, 4.0, -4.0])[actions]
+    v = speed.copy()
+    if late:
+        v[1:] = np.where(actions[1:] != actions[:-1], 0.5 * (speed[1:] + speed[:-1]), speed[1:])
+    col = np.concatenate([[40.0], 40.0 + np.cumsum(v[:-1])])
+    target = np.stack([np.zeros_like(col), col], axis=1)
+    c = np.concatenate([[False], np.abs(np.diff(v)) > 0.5])
+    e = np.concatenate([[False], actions[1:] != actions[:-1]])
+    return target, c, e
+
+
+def test_a_late_answer_is_hypothesised_at_its_full_speed():
+    """Eq. (5) at the step of the action change clusters the transitions
+    (+-2 px from rest, 0 on a reversal); the lag the new action explains best
+    (1 step) gives the speeds a held action keeps: +4, -4 and 0 px/step."""
+    actions = _held_actions(np.random.default_rng(0), 3000)
+    target, c, e = _answer(actions, late=True)
+    cfg = ProposalConfig(min_count=10)
+    lag, r2 = response_lag(target, c, e, actions, 3)
+    assert lag == 1 and r2[1] > 0.99 > r2[0]
+    h = propose(None, target, c, e, cfg, seed=0, actions=actions)
+    assert dict(h.diagnostics)["lag"] == 1
+    np.testing.assert_allclose(np.sort(np.asarray(h.means)[:, 1]), [-4.0, 0.0, 4.0], atol=1e-6)
+    same_step = propose(None, target, c, e, dataclasses.replace(cfg, max_lag=0), seed=0, actions=actions)
+    assert not np.isin(np.abs(np.asarray(same_step.means)[:, 1]), [4.0]).any()
+
+
+def test_an_immediate_answer_keeps_the_same_step_hypotheses():
+    actions = _held_actions(np.random.default_rng(1), 3000)
+    target, c, e = _answer(actions, late=False)
+    cfg = ProposalConfig(min_count=10)
+    h = propose(None, target, c, e, cfg, seed=0, actions=actions)
+    ref = propose(None, target, c, e, dataclasses.replace(cfg, max_lag=0), seed=0)
+    assert dict(h.diagnostics)["lag"] == 0
+    for a, b in ((h.means, ref.means), (h.eps, ref.eps), (h.counts, ref.counts)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_lagged_interactions():
+    c = np.array([False, True, False, True, True, False, False, False])
+    e = np.array([True, True, False, True, False, True, False, False])
+    np.testing.assert_array_equal(lagged_interactions(c, e, 0), [1, 3])
+    # lag 1: a changepoint at t or t+1, no other action change at t+1 (t = 0
+    # is followed by one), t and t+1 valid.
+    np.testing.assert_array_equal(lagged_interactions(c, e, 1), [1, 3])
+    np.testing.assert_array_equal(lagged_interactions(c, e, 1, valid=np.array([True] * 4 + [False] * 4)), [1])
+    np.testing.assert_array_equal(correlated_displacements(np.arange(16.0).reshape(8, 2) ** 2, c, e, 1), [[20.0, 24.0], [36.0, 40.0]])
+    with pytest.raises(ValueError, match="lag"):
+        lagged_interactions(c, e, -1)
+    with pytest.raises(ValueError, match="max_lag"):
+        ProposalConfig(max_lag=-1)
+
+
+def test_a_narrow_prior_keeps_few_points_of_three_speeds_apart():
+    """ALE's paddle displacements at lag 1 on the quick preset's D (73
+    points, px/step). scikit-learn's default prior (every cluster as wide as
+    all the points) merged them into one cluster on seeds 1, 2 and 5."""
+    rows = [0, 0, -0, 0, -0, 0, -0, 0, -0, 0, 0, -0, 0, -0, -0, 0, -0.03, -0, 0, 0, 0, 0, 0, -0, 0, 0.06, -0, -0, -0, -0, 0, 0, 0, -0, 0, -0, 0, -0, 0, -0, -0, -0, -0, 0, 0, -0, -0, -0.18, -0, -0, -0, 0, 0, -0, 0, 0, 0.28, 0, -0, 0, -0, -0, -0, 0, 0, -0, -0, -0, 0, -0, -0, -0, 0]
+    cols = [0, 0, -11.74, 0, 12.04, -11.73, 10.68, -11.72, 10.68, -0, -12.04, 10.68, 0, 10.68, 10.68, 0, 0.1, 12.04, 11.47, 0, 0, 11.98, 0, 10.69, 0, 0.05, -2.29, 0, -12.41, 10.68, 0, 3.73, 0, 10.68, 0, -12.04, 0, -3.45, 0, -3.45, 10.68, -11.74, 10.68, 0, 5.78, 10.68, -11.74, 0.3, 10.68, -11.71, 10.68, 0, -12.04, 10.68, 0, 11.71, 0.38, 12.02, -3.09, 0, -3.45, -11.74, 10.68, 0, -11.74, 10.68, -11.71, 10.68, 0, -12.04, 10.68, -6.06, 4.71]
+    x = np.stack([np.asarray(rows), np.asarray(cols)], axis=1)
+    for seed in range(6):
+        h = cluster_displacements(x, ProposalConfig(min_count=8, prior_std=1.0), seed)
+        np.testing.assert_allclose(np.sort(np.asarray(h.means)[:, 1]), [-9.4, 0.0, 10.3], atol=0.1)
+    with pytest.raises(ValueError, match="prior_std"):
+        ProposalConfig(prior_std=0.0)
