@@ -127,7 +127,8 @@ class HyPEConfig:
     evaluation: tuple = (None,)
     """An ``EvaluationConfig`` per level learned (the last is reused; None = default)."""
     reward_threshold: float = 20.0
-    """Stop when an option's extrinsic score reaches this."""
+    """Stop when an option's extrinsic score reaches this, and random play's
+    score on D (``LoopState.random_score``)."""
     score_envs: int = 8
     """``stop_rule="score"``: episodes per top option (at most)."""
     score_batch: int = 0
@@ -149,6 +150,13 @@ class HyPEConfig:
     the threshold; the random score is read from D."""
     stop_z: float = 1.645
     """z of that bound (1.645: 5% one-sided)."""
+    stop_confirm: bool = True
+    """``"evaluation"``: before stopping, hold the option with the highest
+    bound alone for ``score_envs`` episodes of ``score_steps`` steps (frames
+    charged) and stop only if that scores the threshold too. The causal
+    test's rollouts switch options every few steps, so reward that comes late
+    (a brick broken after the paddle hit the ball) is credited to whichever
+    option then plays. False: the bound alone decides (no frames)."""
     frame_budget: int = 200_000
     """Stop before a stage once this many env frames are spent."""
     max_iterations: int = 6
@@ -176,6 +184,8 @@ class HyPEConfig:
             bad("stop_rule", f"one of {STOP_RULES}")
         if not (np.isfinite(self.stop_z) and self.stop_z >= 0):
             bad("stop_z", "a finite number >= 0")
+        if not isinstance(self.stop_confirm, (bool, np.bool_)):
+            bad("stop_confirm", "a bool")
         if self.perception not in PERCEPTIONS:
             bad("perception", f"one of {PERCEPTIONS}")
         for name in ("random_frames", "record_frames", "score_envs", "score_steps", "frame_budget", "max_iterations"):

@@ -103,7 +103,9 @@ class LoopState:
     level's, ``f1`` the reward proposal's Eq. 3; from pixels found by the
     partner search), which no level controls; ``hold_mean``: random play's
     mean hold in steps (0: the config's), and ``holds_tried`` the ``(hold,
-    F1)`` of each random play searched for it (``retry_holds``)."""
+    F1)`` of each random play searched for it (``retry_holds``);
+    ``random_score``: the extrinsic score of the latest random play, in the
+    stop rule's units (an option must reach it too to stop the loop)."""
 
     hierarchy: hi.Hierarchy
     objects: tuple = ()
@@ -125,6 +127,7 @@ class LoopState:
     partners: tuple = ()
     hold_mean: float = 0.0
     holds_tried: tuple = ()
+    random_score: float = 0.0
     finished: bool = False
     success: bool = False
     reason: str = ""
@@ -192,7 +195,8 @@ def random_data(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, 
                                     cfg.score_steps, random_policy=True)
         frames = cfg.score_envs * cfg.score_steps
         s = s.charge("score", frames)
-    s = dataclasses.replace(s, curve=s.curve + ((s.frames, float(sc.mean())),), source=0)
+    s = dataclasses.replace(s, curve=s.curve + ((s.frames, float(sc.mean())),), source=0,
+                            random_score=float(sc.mean()))
     out.log("random_data", frames=cfg.random_frames, hold_mean=cfg.hold_mean, reward_sum=float(data.reward.sum()),
             episodes=int(data.done.sum()), random_score=float(sc.mean()), score_frames=frames)
     unit = "per episode" if cfg.stop_rule == "score" else f"per {cfg.score_steps} steps"
@@ -576,17 +580,57 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
     out.log("added", object=lvl.name, kind=lvl.kind, level=level, num_options=oset.num_options,
             extrinsic_per_option=_rounded(sc, 4), best=best, threshold=cfg.reward_threshold,
             score_frames=score_frames, **({"score_episodes": episodes} if cfg.stop_rule == "score" else {}),
-            stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4))
+            stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4), random_score=s.random_score)
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
             f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
-    if best_bound >= cfg.reward_threshold:
-        what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
-        return finish(s, out, f"option of {lvl.name} {what} {best_bound:.3f} >= {cfg.reward_threshold}", True)
+    # "High task reward" is also more than random play earns: ALE's random
+    # play scores above the clone's thresholds (points, not blocks), and a
+    # paddle option's causal-test rollouts, in which the other options play
+    # too, cleared them and stopped the loop with a policy that tests at 0.
+    stop = best_bound >= cfg.reward_threshold and best_bound >= s.random_score
+    if best_bound >= cfg.reward_threshold and not stop:
+        out.say(f"not stopping: {best_bound:.3f} is below random play's {s.random_score:.3f}")
+    what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
+    what = f"{what} {best_bound:.3f}"
+    if stop and cfg.stop_rule == "evaluation" and cfg.stop_confirm:
+        s, stop, held = _confirm_stop(ctx, s, out, lvl, int(np.argmax(bound)), jax.random.fold_in(key, 2))
+        what = f"earns extrinsic {held:.3f} held alone (lower bound {best_bound:.3f})"
+    if stop:
+        return finish(s, out, f"option of {lvl.name} {what} >= {cfg.reward_threshold}", True)
     if lvl.kind == "reward":
         # Nothing joins the chain above a reward level, so data recorded
         # with it could change no later decision: learn it again or stop.
         return _improve_reward(ctx, s, out, cand, best_bound, f"scores {best_bound:.3f} < {cfg.reward_threshold}")
     return dataclasses.replace(s, needs_data=True)
+
+
+def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: int,
+                  key: jax.Array) -> tuple[LoopState, bool, float]:
+    """``stop_confirm``: hold top ``option`` alone for ``score_envs`` episodes
+    of ``score_steps`` steps (frames charged as ``"score"``) and stop only if
+    its mean return reaches the threshold and random play's score. Returns the
+    state, whether to stop and that mean return (per ``score_steps`` steps).
+
+    The causal test switches the active option every few steps, and a point
+    (a brick broken) is credited to whichever option is active when it comes,
+    many steps after the paddle touched the ball: a paddle option there was
+    credited 11.6 points per 400 steps and held alone scored 0."""
+    cfg = ctx.config
+    h = s.hierarchy
+    one = h.levels[-1]
+    if one.num_options > 1:
+        h = hi.hierarchy(h.num_primitives, tuple(h.levels[:-1]) + (hi.subset(one, [option]),))
+    ret, episodes = _score(ctx, h, key)
+    frames = episodes * cfg.score_steps
+    s = s.charge("score", frames)
+    held = float(ret[0])
+    ok = held >= cfg.reward_threshold and held >= s.random_score
+    out.log("stop_confirm", object=lvl.name, option=option, held_score=held, episodes=episodes, frames=frames,
+            threshold=cfg.reward_threshold, random_score=s.random_score, stop=ok)
+    if not ok:
+        out.say(f"not stopping: option {option} of {lvl.name} held alone for {episodes} episodes earns "
+                f"{held:.3f} (threshold {cfg.reward_threshold}, random play {s.random_score:.3f})")
+    return s, ok, held
 
 
 def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, score: float | None,

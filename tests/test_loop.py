@@ -525,7 +525,7 @@ def test_reward_lower_bound():
 
 def test_evaluation_stop_rule_reads_the_causal_rollouts_and_charges_no_frames(tmp_path):
     # threshold 0: the first added level stops the loop on its causal test's reward.
-    cfg = tiny_pusher(max_stages=5, stop_rule="evaluation", reward_threshold=0.0, stop_z=0.0)
+    cfg = tiny_pusher(max_stages=5, stop_rule="evaluation", reward_threshold=0.0, stop_z=0.0, stop_confirm=False)
     env, _ = envs.make("Pusher")
     res = loop.run(env, cfg, jax.random.PRNGKey(3), run_dir=tmp_path, verbose=False)
     assert res.finished and res.success and "lower bound" in res.reason
@@ -536,6 +536,51 @@ def test_evaluation_stop_rule_reads_the_causal_rollouts_and_charges_no_frames(tm
     assert added["stop_rule"] == "evaluation" and added["score_frames"] == 0
     ev_rec = [r for r in res.log if r["event"] == "evaluation"][0]
     assert res.ledger[[k for k in res.ledger if k.startswith("evaluate_")][0]] == ev_rec["frames"]
+
+
+def test_the_loop_stops_only_above_random_play(tmp_path):
+    """An option whose score clears the threshold but not random play's (ALE:
+    random play earns more points than the clone's thresholds) does not stop
+    the loop; the same level above random play does."""
+    from hypejax import stages
+
+    cfg = tiny_pusher(max_stages=3, stop_rule="evaluation", reward_threshold=0.0, stop_z=0.0)
+    env, params = envs.make("Pusher")
+    s = loop.run(env, cfg, jax.random.PRNGKey(3), verbose=False).state
+    assert s.candidate is not None and s.candidate.hypotheses is not None and s.random_score >= 0.0
+    ctx, key = stages.Context(env, params, cfg), jax.random.PRNGKey(4)
+    done, out = stages.evaluate(ctx, s, key)
+    assert done.finished and done.success
+    bound = [f for e, f in out if e == "added"][0]["lower_bound_per_option"]
+    above, out = stages.evaluate(ctx, dataclasses.replace(s, random_score=max(bound) + 1.0), key)
+    assert not above.finished and above.needs_data and above.hierarchy.depth == 1
+    assert any(e is None and "below random play" in f for e, f in out)
+
+
+def test_the_evaluation_stop_is_confirmed_by_holding_the_option(tmp_path, monkeypatch):
+    """With ``stop_confirm`` the screen's stop costs one option's games, charged
+    as "score"; held alone below the bar, the loop goes on."""
+    from hypejax import stages
+
+    cfg = tiny_pusher(max_stages=4, stop_rule="evaluation", reward_threshold=0.0, stop_z=0.0, score_envs=3,
+                      score_steps=40)
+    env, params = envs.make("Pusher")
+    res = loop.run(env, cfg, jax.random.PRNGKey(3), run_dir=tmp_path, verbose=False)
+    assert res.finished and res.success and "held alone" in res.reason
+    conf = [r for r in res.log if r["event"] == "stop_confirm"]
+    assert len(conf) == 1 and conf[0]["stop"] and conf[0]["frames"] == 3 * 40 == res.ledger["score"]
+    assert res.frames == sum(res.ledger.values())
+    # The same level with its option scoring below the threshold when held
+    # alone (the games replaced by a stub): the screen passes, the loop goes on.
+    s = loop.run(env, dataclasses.replace(cfg, max_stages=3), jax.random.PRNGKey(3), verbose=False).state
+    ctx = stages.Context(env, params, cfg)
+    monkeypatch.setattr(stages.rollouts, "score_options", lambda *a, **k: np.array([-1.0], np.float32))
+    going, out = stages.evaluate(ctx, s, jax.random.PRNGKey(4))
+    assert not going.finished and going.needs_data and going.hierarchy.depth == 1
+    held = [f for e, f in out if e == "stop_confirm"][0]
+    assert held["stop"] is False and held["held_score"] == -1.0
+    assert dict(going.ledger)["score"] == held["frames"] == 120 and "score" not in dict(s.ledger)
+    assert any(e is None and "held alone" in f for e, f in out)
 
 
 def _stage_dirs(d):
