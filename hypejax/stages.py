@@ -583,10 +583,9 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
             stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4), random_score=s.random_score)
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
             f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
-    # "High task reward" is also more than random play earns: ALE's random
-    # play scores above the clone's thresholds (points, not blocks), and a
-    # paddle option's causal-test rollouts, in which the other options play
-    # too, cleared them and stopped the loop with a policy that tests at 0.
+    # "High task reward" is also more than random play earns: a threshold
+    # set in one game's units (the clone's blocks) can sit below random
+    # play's score in another's (ALE's points).
     stop = best_bound >= cfg.reward_threshold and best_bound >= s.random_score
     if best_bound >= cfg.reward_threshold and not stop:
         out.say(f"not stopping: {best_bound:.3f} is below random play's {s.random_score:.3f}")
@@ -613,8 +612,8 @@ def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: i
 
     The causal test switches the active option every few steps, and a point
     (a brick broken) is credited to whichever option is active when it comes,
-    many steps after the paddle touched the ball: a paddle option there was
-    credited 11.6 points per 400 steps and held alone scored 0."""
+    many steps after the paddle touched the ball, so a paddle option that
+    never hits the ball alone can clear the bound (RESULTS.md, ALE)."""
     cfg = ctx.config
     h = s.hierarchy
     one = h.levels[-1]
