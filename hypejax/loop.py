@@ -461,8 +461,12 @@ def _checked_state(tree: Any, path: Path) -> LoopState:
 
 def best_option(log: list[dict]) -> int:
     """The top option the loop scored highest when it added its last level
-    (the ``"added"`` decision of ``log``, as in ``metrics.jsonl``); 0 without one."""
+    (the ``"added"`` decision of ``log``, as in ``metrics.jsonl``), or the
+    option whose play confirmed the stop after it (``"stop_confirm"``); 0
+    without one."""
     for rec in reversed(log):
+        if rec.get("event") == "stop_confirm" and rec["stop"]:
+            return int(rec["option"])
         if rec.get("event") == "added":
             return int(np.argmax(rec["extrinsic_per_option"]))
     return 0

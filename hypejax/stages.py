@@ -583,14 +583,10 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
             stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4), random_score=s.random_score)
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
             f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
-    # "High task reward" is also more than random play earns: a threshold
-    # set in one game's units (the clone's blocks) can sit below random
-    # play's score in another's (ALE's points).
-    stop = best_bound >= cfg.reward_threshold and best_bound >= s.random_score
+    stop = _clears(cfg, s, best_bound)
     if best_bound >= cfg.reward_threshold and not stop:
         out.say(f"not stopping: {best_bound:.3f} is below random play's {s.random_score:.3f}")
-    what = "earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)"
-    what = f"{what} {best_bound:.3f}"
+    what = ("earns extrinsic" if cfg.stop_rule == "score" else "earns extrinsic (lower bound)") + f" {best_bound:.3f}"
     if stop and cfg.stop_rule == "evaluation" and cfg.stop_confirm:
         s, stop, held = _confirm_stop(ctx, s, out, lvl, int(np.argmax(bound)), jax.random.fold_in(key, 2))
         what = f"earns extrinsic {held:.3f} held alone (lower bound {best_bound:.3f})"
@@ -601,6 +597,14 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
         # with it could change no later decision: learn it again or stop.
         return _improve_reward(ctx, s, out, cand, best_bound, f"scores {best_bound:.3f} < {cfg.reward_threshold}")
     return dataclasses.replace(s, needs_data=True)
+
+
+def _clears(cfg: Any, s: LoopState, score: float) -> bool:
+    """Whether an option's score stops the loop: "high task reward" is the
+    threshold and also more than random play earns (a threshold set in one
+    game's units, the clone's blocks, can sit below random play's score in
+    another's, ALE's points)."""
+    return score >= cfg.reward_threshold and score >= s.random_score
 
 
 def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: int,
@@ -623,7 +627,7 @@ def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: i
     frames = episodes * cfg.score_steps
     s = s.charge("score", frames)
     held = float(ret[0])
-    ok = held >= cfg.reward_threshold and held >= s.random_score
+    ok = _clears(cfg, s, held)
     out.log("stop_confirm", object=lvl.name, option=option, held_score=held, episodes=episodes, frames=frames,
             threshold=cfg.reward_threshold, random_score=s.random_score, stop=ok)
     if not ok:

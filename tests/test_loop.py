@@ -569,6 +569,12 @@ def test_the_evaluation_stop_is_confirmed_by_holding_the_option(tmp_path, monkey
     assert res.finished and res.success and "held alone" in res.reason
     conf = [r for r in res.log if r["event"] == "stop_confirm"]
     assert len(conf) == 1 and conf[0]["stop"] and conf[0]["frames"] == 3 * 40 == res.ledger["score"]
+    assert loop.best_option(res.log) == conf[0]["option"]
+    # The final test plays the option whose play confirmed the stop, which
+    # can differ from the one credited most in the causal test's rollouts.
+    log = [{"event": "added", "extrinsic_per_option": [9.0, 1.0]}, {"event": "stop_confirm", "option": 1, "stop": True}]
+    assert loop.best_option(log) == 1 and loop.best_option(log[:1]) == 0
+    assert loop.best_option(log[:1] + [dict(log[1], stop=False)]) == 0
     assert res.frames == sum(res.ledger.values())
     # The same level with its option scoring below the threshold when held
     # alone (the games replaced by a stub): the screen passes, the loop goes on.
