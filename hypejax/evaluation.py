@@ -222,7 +222,9 @@ class EvaluationConfig:
         ``es`` (``hidden``, ``max_frames``) and ``es_inputs``.
       mlp_hidden: hidden widths of the ``"mlp"`` network.
       duration, interrupt: static execution settings of the returned
-        :class:`~hypejax.hierarchy.OptionSet` when it is used as a lower level.
+        :class:`~hypejax.hierarchy.OptionSet` when it is used as a lower level
+        or as the top. The option MDP is learned holding each choice
+        ``duration`` steps too (``OptionEnvConfig.hold``, which stays 1 here).
       name: label of the option set (error messages, reports).
     """
 
@@ -261,6 +263,10 @@ class EvaluationConfig:
             raise TypeError(
                 f"option_env must be an OptionEnvConfig, got {type(self.option_env).__name__}"
             )
+        if self.option_env.hold != 1:
+            raise ValueError("EvaluationConfig: set duration, not option_env.hold: the options are learned "
+                             f"holding their choices as long as they run (got option_env.hold="
+                             f"{self.option_env.hold})")
         if not (isinstance(self.retry_failed, (int, np.integer)) and not isinstance(self.retry_failed, bool)
                 and self.retry_failed >= 0):
             raise ValueError(f"EvaluationConfig.retry_failed must be an int >= 0, got {self.retry_failed!r}")
@@ -555,7 +561,8 @@ def measure_options(
     With ``return_extrinsic`` also ``extrinsic float32[K]``, the base env's
     reward summed over the steps where k was active, and ``steps
     float32[K]``, their number (the same rollouts: no extra env steps).
-    Uses ``num_envs * num_steps`` env steps.
+    Uses ``num_envs * num_steps`` steps of the option MDP, each
+    ``oenv.config.hold`` env steps or fewer; the means are per env step.
     """
     n_act = oenv.num_actions
     K = oenv.num_options
@@ -582,9 +589,10 @@ def measure_options(
                 a = a_pi if use_random is None else jnp.where(use_random, a, a_pi)
             obs, state, r, _, _, info = oenv.step(k_env, state, a, oparams)
             onehot = jax.nn.one_hot(info["option"], K, dtype=jnp.float32)
-            hit = info["hits"][info["option"]].astype(jnp.float32)
+            hit = info["hit_count"][info["option"]]
             ext = onehot * info["extrinsic_reward"]
-            return (obs, state, seg), (onehot * r, onehot * hit, onehot, ext)
+            n = onehot * info["env_steps"].astype(jnp.float32)
+            return (obs, state, seg), (onehot * r, onehot * hit, n, ext)
 
         _, out = jax.lax.scan(body, (obs, state, jnp.int32(-1)), jax.random.split(k_run, num_steps))
         return jax.tree.map(lambda x: x.sum(axis=0), out)
@@ -727,9 +735,12 @@ def learn_option_set(
     oparams = OptionEnvParams(
         base=env_params, hierarchy=hierarchy, source=source, target=target, hypotheses=hypotheses
     )
-    oenv = OptionEnv(env, oparams, config.option_env)
+    # Learned as they will run: holding each choice config.duration steps.
+    oenv = OptionEnv(env, oparams, dataclasses.replace(config.option_env, hold=config.duration))
     k_train, k_eval, k_rand = jax.random.split(key, 3)
-    eval_once = config.eval_envs * config.eval_steps
+    # A hold cut short by an episode's end is charged whole (an upper bound).
+    hold = config.duration
+    eval_once = config.eval_envs * config.eval_steps * hold
     ladder: list[dict] = []
     if config.learner == "ppo":
         progs = _programs(env, dataclasses.replace(config, name=""), _OEnvKey(oenv))
@@ -740,7 +751,7 @@ def learn_option_set(
             init_params = net.init(k_init, jnp.zeros((oenv.obs_size,), jnp.float32))
         out = progs["train"](k_train, oparams, init_params)
         check_finite(out, f"option set {config.name!r} (PPO)")
-        params, metrics, train_frames = out.params, out.metrics, int(out.total_env_steps)
+        params, metrics, train_frames = out.params, out.metrics, int(out.total_env_steps) * hold
         r_learned, h_learned, x_learned, n_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
         r_random, h_random, _, _ = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
         causal = causal_test(r_learned, r_random, _threshold(config))
@@ -769,6 +780,7 @@ def learn_option_set(
                 r_random, h_random, _, _ = progs["measure"](k_rand, oparams, p_i, jnp.bool_(True))
                 eval_frames += eval_once
             eval_frames += eval_once
+            f_i = int(f_i) * hold
             train_frames += f_i
             c_i = causal_test(r_l, r_random, _threshold(config))
             n_pass = int(np.asarray(c_i.passed).sum())

@@ -57,6 +57,16 @@ class OptionEnvConfig:
         episode of the ball option last as long as the option keeps the ball
         in play, so a CMA-ES fitness rewards not missing, and the frames it
         uses are those of the play actually experienced.
+      hold: base-env steps one action of the level being learned is held:
+        a step of this MDP runs ``hold`` base steps (fewer when the episode
+        ends), its reward their sum, as frame-skip does for Atari agents.
+        The learned options then hold their choices as long when run
+        (``OptionSet.duration``; ``EvaluationConfig.duration`` sets both).
+        An option that re-chooses every step explores by dithering: the
+        reward option over four push options would have to pick one push
+        for the ~10 steps it takes to walk round the block and push it
+        before it learns that the push helps. ``switch_every`` counts
+        steps of this MDP. 1 (the original): re-choose every step.
     """
 
     switch_every: int = 50
@@ -71,8 +81,11 @@ class OptionEnvConfig:
     rel_scale: float | None = None
     reward_source: str = "target"
     end_on_life_loss: bool = False
+    hold: int = 1
 
     def __post_init__(self):
+        if isinstance(self.hold, bool) or not isinstance(self.hold, int) or self.hold < 1:
+            raise ValueError(f"hold must be an int >= 1, got {self.hold!r}")
         if self.switch_every < 1:
             raise ValueError(f"switch_every must be >= 1, got {self.switch_every}")
         if self.reward_source not in ("target", "extrinsic"):
@@ -127,11 +140,15 @@ class OptionEnv(Environment):
     * terminated / truncated: those of the base env, passed through (a switch
       of k does not end an episode); ``info`` holds ``extrinsic_reward``,
       ``option`` (the k that was rewarded), ``hits`` (bool[K], B_k for all k),
+      ``env_steps`` (base steps taken: ``hold``, or fewer when the episode
+      ended), ``hit_count`` (float[K], base steps with B_k = 1),
       ``primitive_action`` and ``base_info``.
 
-    Every step of this MDP is one base-env step: the level being learned
-    re-chooses every step (as the original); levels below keep their own
-    ``duration``. The env object holds static configuration; everything with
+    Every step of this MDP is ``config.hold`` base-env steps (1, as the
+    original: the level being learned re-chooses every step); levels below
+    keep their own ``duration``. With ``hold > 1`` the reward,
+    ``extrinsic_reward`` and ``hit_count`` are sums over the held steps and
+    ``hits`` is "B_k on any of them". The env object holds static configuration; everything with
     arrays lives in :class:`OptionEnvParams` (``default_params`` returns the
     params given at construction). Equality is identity, so two OptionEnvs
     never share compiled code through their defaults.
@@ -230,9 +247,9 @@ class OptionEnv(Environment):
             time=jnp.int32(0),
         )
 
-    def step_env(self, key, state: OptionEnvState, action, params: OptionEnvParams):
+    def _step_once(self, key_act, key_step, state: OptionEnvState, action, params: OptionEnvParams):
+        """One base-env step of a held ``action``; k is not redrawn."""
         cfg = self.config
-        key_act, key_step, key_k = jax.random.split(key, 3)
         src_t = locate(params.source, state.base_obs, state.last_action)
         tar_t = locate(params.target, state.base_obs, state.last_action)
         if params.hierarchy.depth:
@@ -281,15 +298,12 @@ class OptionEnv(Environment):
                 e, tar_t, tar_tp1, c, params.hypotheses, state.k, cfg.eps_prox
             )
 
-        switch = state.k_steps + 1 >= cfg.switch_every
-        k = jnp.where(switch, self._draw_k(key_k), state.k)
-        k_steps = jnp.where(switch, 0, state.k_steps + 1).astype(jnp.int32)
         new_state = OptionEnvState(
             base_state=base_state,
             base_obs=base_obs,
             hstate=hstate,
-            k=k,
-            k_steps=k_steps,
+            k=state.k,
+            k_steps=state.k_steps,
             prev_src=src_t,
             prev_tar=tar_t,
             last_action=jnp.asarray(prim, jnp.int32),
@@ -299,9 +313,40 @@ class OptionEnv(Environment):
             "extrinsic_reward": jnp.asarray(r_ext, jnp.float32),
             "option": state.k,
             "hits": hits,
+            "hit_count": hits.astype(jnp.float32),
+            "env_steps": jnp.int32(1),
             "primitive_action": jnp.asarray(prim, jnp.int32),
             "base_info": base_info,
         }
+        return new_state, jnp.asarray(reward, jnp.float32), term, trunc, info
+
+    def step_env(self, key, state: OptionEnvState, action, params: OptionEnvParams):
+        cfg = self.config
+        key_act, key_step, key_k = jax.random.split(key, 3)
+        out = self._step_once(key_act, key_step, state, action, params)
+        if cfg.hold > 1:
+            # The held action's remaining steps; those after the episode's
+            # end change nothing (the env resets once, after this step).
+            add = ("extrinsic_reward", "hit_count", "env_steps")
+
+            def more(c, k):
+                st, r, term, trunc, info = c
+                done = term | trunc
+                s2, r2, t2, tr2, i2 = self._step_once(k[0], k[1], st, action, params)
+                keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
+                info = {**keep(i2, info), **{n: info[n] + jnp.where(done, 0, i2[n]) for n in add},
+                        "hits": info["hits"] | (~done & i2["hits"]), "option": info["option"]}
+                return (keep(s2, st), r + jnp.where(done, 0.0, r2), term | (~done & t2),
+                        trunc | (~done & tr2), info), None
+
+            rest = jax.random.split(jax.random.fold_in(key_k, 1), (cfg.hold - 1, 2))
+            out, _ = jax.lax.scan(more, out, rest)
+        new_state, reward, term, trunc, info = out
+        switch = state.k_steps + 1 >= cfg.switch_every
+        new_state = new_state.replace(
+            k=jnp.where(switch, self._draw_k(key_k), state.k),
+            k_steps=jnp.where(switch, 0, state.k_steps + 1).astype(jnp.int32),
+        )
         return new_state, reward, term, trunc, info
 
     def state_obs(self, state: OptionEnvState, params: OptionEnvParams) -> jax.Array:

@@ -45,6 +45,7 @@ __all__ = [
     "BREAKOUT_LOOP_QUICK",
     "PUSHER_LOOP",
     "PUSHER_LOOP_QUICK",
+    "PUSHER_PIXELS_QUICK",
     "overlay",
     "full",
     "quick",
@@ -290,24 +291,42 @@ PUSHER_LOOP = HyPEConfig(
     # the one learned on 400k succeeded in 0.78-0.89 of test episodes.
     max_relearns=1,
 )
-# The quick reward stage is shrunk to exercise the stage, not to pass it.
+# The quick pusher shows the whole chain (gripper -> block -> reward) in ~3
+# minutes: the full preset's reward level on half its block budget and a
+# third of its records. A 30k-frame record holds 60-80 correlated pushes
+# (the block's four directions) and ~30 reward changes; 2k frames held 3
+# pushes, too few for any hypothesis. On 100k steps the block options were
+# too weak for the reward option over them to pass Eq. (8) (0.0014
+# successes per step against random's 0.0005, eps 0.001); on 200k it
+# passes. The stop score is the full preset's: below it, one block option
+# held throughout ("push up") already ends the loop.
 PUSHER_LOOP_QUICK = {
     "random_frames": 1000,
-    "record_frames": 2000,
+    "record_frames": 30_000,
     "discovery_primitive.generations": 20,
     "discovery_object.generations": 20,
     "proposal.0.min_count": 10,
-    "proposal.1.min_count": 10,
+    "proposal.1.min_count": 8,
     "evaluation.0.ppo.total_timesteps": 4096, "evaluation.0.eval_envs": 4, "evaluation.0.eval_steps": 100,
+    "evaluation.1.ppo.total_timesteps": 200_000,
+    "max_relearns": 0,
+    "score_envs": 8,
+    "frame_budget": 800_000,
+    "max_iterations": 3,
+}
+# From pixels every recorded frame is searched by CMA-ES (minutes per 10k
+# frames on 2 cores): the quick pixel run keeps small records and budgets,
+# which exercise each stage without passing the block or reward level.
+PUSHER_PIXELS_QUICK = {
+    "record_frames": 2000,
+    "proposal.1.min_count": 10,
     "evaluation.1.ppo.total_timesteps": 16_384, "evaluation.1.eval_envs": 4, "evaluation.1.eval_steps": 200,
     "reward_evaluation.ppo.total_timesteps": 8192, "reward_evaluation.ppo.num_envs": 8,
     "reward_evaluation.ppo.num_steps": 32, "reward_evaluation.eval_envs": 4, "reward_evaluation.eval_steps": 300,
     "reward_threshold": 0.5,
-    "max_relearns": 0,
     "score_batch": 2,
     "score_envs": 4,
     "frame_budget": 80_000,
-    "max_iterations": 3,
 }
 PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels"}
 
@@ -362,4 +381,6 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
         config = overlay(config, quick_overlay)
     if key == "pusher" and perception == "pixels":
         config = overlay(config, PUSHER_PIXELS)
+        if quick:
+            config = overlay(config, PUSHER_PIXELS_QUICK)
     return config

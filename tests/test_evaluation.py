@@ -423,3 +423,53 @@ def test_margin_fitness_weights_each_reward_by_its_distance_inside_eps_prox(push
         _, s_m, r_m, *_ = margin.step(k, s_m, jnp.int32(t % 5), fp)
         assert float(r_p) == 1.0
         np.testing.assert_allclose(float(r_m), max(0.0, 1.0 - d / 100.0), rtol=1e-5)
+
+
+
+def test_a_held_action_is_several_base_steps(pusher):
+    """hold=3: one step of the option MDP is three base steps of the same
+    action (the pusher is deterministic away from resets), rewards and hits
+    summed; an episode that ends within a hold ends the step there."""
+    env, params = envs.make("Pusher", max_steps_in_episode=7)
+    hyps = make_hypotheses([[0, 3], [0, -3]], 0.5)
+    op = oe.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.primitive_actions(),
+                           target=pe.state_slice(0), hypotheses=hyps)
+    one = oe.OptionEnv(env, op, oe.OptionEnvConfig(switch_every=1000, use_changepoint=False))
+    three = oe.OptionEnv(env, op, oe.OptionEnvConfig(switch_every=1000, use_changepoint=False, hold=3))
+    _, s1 = one.reset(jax.random.key(0), op)
+    _, s3 = three.reset(jax.random.key(0), op)
+    s3 = s3.replace(k=jnp.int32(0))
+    s1 = s1.replace(k=jnp.int32(0))
+    step1, step3 = jax.jit(one.step_env), jax.jit(three.step_env)
+    rewards, hits, grip = [], [], []
+    for t in range(6):
+        s1, r, *_, info = step1(jax.random.key(t), s1, jnp.int32(4), op)  # right: option 0's +3 px
+        rewards.append(float(r)), hits.append(np.asarray(info["hit_count"]))
+        grip.append(np.asarray(s1.base_state.gripper))
+    for t in range(2):
+        s3, r, term, trunc, info = step3(jax.random.key(t), s3, jnp.int32(4), op)
+        np.testing.assert_array_equal(np.asarray(s3.base_state.gripper), grip[3 * t + 2])
+        assert float(r) == pytest.approx(sum(rewards[3 * t: 3 * t + 3]))
+        np.testing.assert_allclose(np.asarray(info["hit_count"]), np.sum(hits[3 * t: 3 * t + 3], axis=0))
+        assert int(info["env_steps"]) == 3 and not bool(trunc)
+        assert int(s3.k_steps) == t + 1  # switch_every counts steps of the option MDP
+    assert sum(rewards) > 0
+    # Time 6 of a 7-step episode: the hold stops after one base step.
+    s3, r, term, trunc, info = step3(jax.random.key(9), s3, jnp.int32(4), op)
+    assert bool(trunc) and int(info["env_steps"]) == 1 and int(s3.time) == 7
+
+
+def test_options_are_learned_holding_their_choices_as_they_run(pusher, tiny_result):
+    """EvaluationConfig.duration sets the option MDP's hold: frames are charged
+    per base step, and the returned options hold as long."""
+    env, params = pusher
+    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                              pe.state_slice(0), GRIPPER, dataclasses.replace(TINY, duration=2))
+    assert res.train_frames == 2 * tiny_result.train_frames
+    assert res.eval_frames == 2 * tiny_result.eval_frames
+    assert res.trained.duration == 2
+    with pytest.raises(ValueError, match="duration"):
+        dataclasses.replace(TINY, option_env=oe.OptionEnvConfig(hold=2))
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="hold"):
+            oe.OptionEnvConfig(hold=bad)

@@ -16,6 +16,7 @@ from PIL import Image
 
 from experiments import breakout, pusher
 import hypejax
+from hypejax import presets
 from tests.test_agent import check_test_score_reproduced
 
 SCHEMA = {"method": str, "env": str, "seed": int, "frames": int, "score": float, "score_metric": str, "curve": list}
@@ -192,7 +193,12 @@ def test_quick_preset_to_the_end(tmp_path, mod, env_key, extra):
     check_artifacts(out, env_key, mod.SCORE_METRIC)
     recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert recs[-1]["event"] == "finished"
-    assert res["frames"] <= 2 * 80_000
+    perception = "pixels" if extra else None
+    assert res["frames"] <= 2 * presets.quick(env_key, perception).frame_budget
+    if env_key == "pusher" and not extra:
+        # The chain a user is promised: gripper, block, then the reward object.
+        added = [r["object"] for r in recs if r["event"] == "added"]
+        assert added == ["s0", "s2", "reward"], added
     check_test_score_reproduced(out)
 
 
