@@ -60,13 +60,10 @@ class OptionEnvConfig:
       hold: base-env steps one action of the level being learned is held:
         a step of this MDP runs ``hold`` base steps (fewer when the episode
         ends), its reward their sum, as frame-skip does for Atari agents.
-        The learned options then hold their choices as long when run
-        (``OptionSet.duration``; ``EvaluationConfig.duration`` sets both).
-        An option that re-chooses every step explores by dithering: the
-        reward option over four push options would have to pick one push
-        for the ~10 steps it takes to walk round the block and push it
-        before it learns that the push helps. ``switch_every`` counts
-        steps of this MDP. 1 (the original): re-choose every step.
+        Options that run holding their choices (``OptionSet.duration``)
+        are learned holding them as long: ``EvaluationConfig.duration``
+        sets both. ``switch_every`` counts steps of this MDP. 1 (the
+        original): re-choose every step.
     """
 
     switch_every: int = 50
@@ -148,10 +145,11 @@ class OptionEnv(Environment):
     original: the level being learned re-chooses every step); levels below
     keep their own ``duration``. With ``hold > 1`` the reward,
     ``extrinsic_reward`` and ``hit_count`` are sums over the held steps and
-    ``hits`` is "B_k on any of them". The env object holds static configuration; everything with
-    arrays lives in :class:`OptionEnvParams` (``default_params`` returns the
-    params given at construction). Equality is identity, so two OptionEnvs
-    never share compiled code through their defaults.
+    ``hits`` is "B_k on any of them". The env object holds static
+    configuration; everything with arrays lives in :class:`OptionEnvParams`
+    (``default_params`` returns the params given at construction). Equality
+    is identity, so two OptionEnvs never share compiled code through their
+    defaults.
     """
 
     params_cls = OptionEnvParams
