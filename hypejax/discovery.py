@@ -161,11 +161,17 @@ class DiscoveryConfig:
         population, generations, std_init: CMA-ES size, generation limit and
             initial step size (in weight units).
         restarts: extra runs from fresh random means while the best F1 on
-            all frames is still <= eps_f1 (or < target_f1); 0 = none.
+            all frames is still <= eps_f1 (or below target_f1 or
+            restart_below); 0 = none.
         patience: stop a run after this many generations without improving
             the best loss by ``min_improvement``.
         target_f1: stop a run as soon as a candidate's window F1 reaches it
             (None = never).
+        restart_below: restart while the best F1 on all frames is below it,
+            without cutting a run short (None = restart only while nothing is
+            found). An object found at a low F1 can be found imprecisely: the
+            loss cannot see a readout that lags or jitters by a pixel or two,
+            but its changepoints then miss the source's.
         window, num_windows: each generation scores candidates on
             ``num_windows`` contiguous windows of ``window`` frames.
         activity_radius: object sources: windows are drawn in proportion to
@@ -201,6 +207,7 @@ class DiscoveryConfig:
     patience: int = 15
     min_improvement: float = 1e-3
     target_f1: float | None = None
+    restart_below: float | None = None
     window: int = 48
     num_windows: int = 8
     activity_radius: float | None = 12.0
@@ -247,6 +254,10 @@ class DiscoveryConfig:
             raise ValueError(f"DiscoveryConfig.eps_f1 must be in [0, 1), got {self.eps_f1}")
         if not (self.std_init > 0):
             raise ValueError(f"DiscoveryConfig.std_init must be > 0, got {self.std_init}")
+        for name in ("target_f1", "restart_below"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1):
+                raise ValueError(f"DiscoveryConfig.{name} must be in (0, 1] or None, got {v!r}")
         if self.activity_radius is not None and not (self.activity_radius > 0):
             raise ValueError(f"DiscoveryConfig.activity_radius must be > 0 or None, got {self.activity_radius}")
 
@@ -520,7 +531,7 @@ def program_key(config: DiscoveryConfig) -> DiscoveryConfig:
     so that configs differing only in them share one compiled program."""
     return dataclasses.replace(
         config, generations=1, restarts=0, patience=1, min_improvement=0.0,
-        target_f1=None, eps_f1=0.0, activity_radius=None,
+        target_f1=None, restart_below=None, eps_f1=0.0, activity_radius=None,
     )
 
 
@@ -817,7 +828,7 @@ def discover(
         if verbose:
             print(f"[discover] run {run}: F1 on all frames {cand[1]:.3f}", flush=True)
         # Restart only while nothing convincing was found.
-        goal = config.eps_f1 if config.target_f1 is None else max(config.eps_f1, config.target_f1)
+        goal = max([config.eps_f1] + [v for v in (config.target_f1, config.restart_below) if v is not None])
         if best[1] > goal:
             break
     loss, f1, traj, flat = best

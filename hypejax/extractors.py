@@ -42,6 +42,7 @@ vector CMA-ES searches over.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from functools import partial
 from typing import Any, Callable
 
@@ -511,30 +512,29 @@ def background_frame(
     T, H, W = frames.shape
     # A chunk's float copy stays under ~256 MB however long the recording.
     rows_per_chunk = max(1, min(int(rows_per_chunk), (1 << 28) // (4 * T * W)))
-    if leave_out is None:
-        parts = [_median_rows(jnp.asarray(frames[:, r:r + rows_per_chunk])) for r in range(0, H, rows_per_chunk)]
-    else:
-        pos = jnp.asarray(_object_positions(leave_out, T, "leave_out"))
-        size = _box_size(size)
-        parts = [_median_rows_left_out(jnp.asarray(frames[:, r:r + rows_per_chunk]), pos, jnp.int32(r), size)
-                 for r in range(0, H, rows_per_chunk)]
-    med = jnp.concatenate(parts, axis=0)
+    pos = None
+    if leave_out is not None:
+        pos, size = jnp.asarray(_object_positions(leave_out, T, "leave_out")), _box_size(size)
+    cols = jnp.arange(W, dtype=jnp.float32)
+    parts = []
+    # numpy's median selects (introselect, O(T) a pixel); XLA's CPU median
+    # sorts, ~50x slower on a 100k-frame recording (minutes a call).
+    for r in range(0, H, rows_per_chunk):
+        x = np.asarray(frames[:, r:r + rows_per_chunk]).astype(np.float32)
+        if pos is None:
+            parts.append(np.median(x, axis=0))
+            continue
+        rows = jnp.float32(r) + jnp.arange(x.shape[1], dtype=jnp.float32)
+        covered = np.asarray(_covered_rows(pos, rows, cols, size))  # [T, R, W]
+        always = covered.all(axis=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # the always-covered pixels: all-NaN
+            med = np.nanmedian(np.where(covered, np.float32(np.nan), x), axis=0)
+        if always.any():
+            med[always] = np.median(x[:, always], axis=0)
+        parts.append(med)
+    med = jnp.asarray(np.concatenate(parts, axis=0), jnp.float32)
     return med.astype(dtype) if jnp.issubdtype(dtype, jnp.integer) else med
-
-
-@jax.jit
-def _median_rows(frames: jax.Array) -> jax.Array:
-    return jnp.median(frames.astype(jnp.float32), axis=0)
-
-
-@partial(jax.jit, static_argnames=("size",))
-def _median_rows_left_out(frames: jax.Array, positions: jax.Array, row0: jax.Array, size: tuple[int, int]) -> jax.Array:
-    _, R, W = frames.shape
-    rows = row0.astype(jnp.float32) + jnp.arange(R, dtype=jnp.float32)
-    covered = _covered(positions, rows, jnp.arange(W, dtype=jnp.float32), size)  # [T, R, W]
-    x = frames.astype(jnp.float32)
-    left = jnp.nanmedian(jnp.where(covered, jnp.nan, x), axis=0)
-    return jnp.where(jnp.all(covered, axis=0), jnp.median(x, axis=0), left)
 
 
 def frames_view(frames: Any, name: str = "frames") -> Any:
@@ -619,6 +619,9 @@ def _covered(positions: jax.Array, rows: jax.Array, cols: jax.Array, size: tuple
     dr = jnp.abs(rows[None, None, :] - positions[..., 0:1]) <= (sh - 1) / 2.0 + 0.25
     dc = jnp.abs(cols[None, None, :] - positions[..., 1:2]) <= (sw - 1) / 2.0 + 0.25
     return jnp.any(dr[:, :, :, None] & dc[:, :, None, :], axis=1)
+
+
+_covered_rows = jax.jit(_covered, static_argnames=("size",))
 
 
 def _fill(frames: jax.Array, where: jax.Array, background: Any) -> jax.Array:

@@ -328,7 +328,11 @@ PUSHER_PIXELS_QUICK = {
     "score_envs": 4,
     "frame_budget": 80_000,
 }
-PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels"}
+# The gripper is found from 2,000 random frames in ~15 s, so its search is
+# restarted while its F1 is below 0.8: a gripper found at a lower F1 can be
+# tracked a pixel or two off, and the block's search from it then finds the
+# rims its mask leaves (RESULTS.md, pixel seed 3).
+PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "discovery_primitive.restart_below": 0.8}
 
 _PRESETS = {"breakout": (BREAKOUT_LOOP, BREAKOUT_LOOP_QUICK), "pusher": (PUSHER_LOOP, PUSHER_LOOP_QUICK)}
 

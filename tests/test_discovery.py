@@ -155,6 +155,29 @@ def test_discovery_is_deterministic(paddle, breakout_data):
     assert not np.array_equal(runs[0].flat, runs[2].flat)
 
 
+def test_restart_below_restarts_a_found_object_and_keeps_the_best(paddle, breakout_data):
+    # The same short search (program shared with the deterministic test): a
+    # found paddle ends the search unless restart_below asks for more; the
+    # restarts then keep the run-0 candidate unless one of theirs has a lower
+    # loss on all frames.
+    d = breakout_data
+    cfg = dataclasses.replace(dc.PADDLE_SEARCH, generations=4, restarts=2, patience=4)
+    once = dc.discover(d.frames, d.actions, cfg, jax.random.PRNGKey(7), done=d.done, verbose=False)
+    assert bool(once.found) and float(once.f1) < 1.0
+    assert len(once.best_loss) <= 4
+    more = dc.discover(d.frames, d.actions, dataclasses.replace(cfg, restart_below=1.0), jax.random.PRNGKey(7),
+                       done=d.done, verbose=False)
+    assert len(more.best_loss) > len(once.best_loss)
+    np.testing.assert_array_equal(more.best_loss[: len(once.best_loss)], once.best_loss)
+    assert float(more.loss) <= float(once.loss)
+    low = dc.discover(d.frames, d.actions, dataclasses.replace(cfg, restart_below=float(once.f1) / 2),
+                      jax.random.PRNGKey(7), done=d.done, verbose=False)
+    np.testing.assert_array_equal(low.flat, once.flat)
+    for bad in (0.0, 1.5, True):
+        with pytest.raises(ValueError, match="restart_below"):
+            dc.DiscoveryConfig(restart_below=bad)
+
+
 def test_masked_paddle_gives_no_second_object(paddle, breakout_data):
     # Eq. (4): with the learned paddle masked out, the primitive actions have
     # no further object (the ball's motion is not driven by the actions).
