@@ -333,7 +333,7 @@ class OptionEnv(Environment):
                 s2, r2, t2, tr2, i2 = self._step_once(k[0], k[1], st, action, params)
                 keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
                 info = {**keep(i2, info), **{n: info[n] + jnp.where(done, 0, i2[n]) for n in add},
-                        "hits": info["hits"] | (~done & i2["hits"]), "option": info["option"]}
+                        "hits": info["hits"] | (~done & i2["hits"])}
                 return (keep(s2, st), r + jnp.where(done, 0.0, r2), term | (~done & t2),
                         trunc | (~done & tr2), info), None
 
