@@ -163,6 +163,11 @@ class HyPEConfig:
     """Most option sets tried (evaluations) in one run."""
     max_retries: int = 0
     """Times to record more data and start again when every source failed."""
+    remnant_retries: int = 0
+    """From pixels: times a search that found a remnant of a learned object
+    (rims its mask box leaves, which move as it does) masks that remnant too
+    and searches the same source again. The remnant is treated as part of its
+    object: the object found next paints both over at run time."""
     max_relearns: int = 0
     """Times a reward level that fails Eq. (8) or scores below the threshold is
     learned again from scratch (nothing can join the chain above it, so more
@@ -195,6 +200,8 @@ class HyPEConfig:
             bad("score_batch", "an int >= 0")
         if not (is_int(self.max_retries) and self.max_retries >= 0):
             bad("max_retries", "an int >= 0")
+        if not (is_int(self.remnant_retries) and self.remnant_retries >= 0):
+            bad("remnant_retries", "an int >= 0")
         if not (is_int(self.max_relearns) and self.max_relearns >= 0):
             bad("max_relearns", "an int >= 0")
         if not (np.isfinite(self.relearn_scale) and self.relearn_scale > 0):

@@ -290,6 +290,10 @@ PUSHER_LOOP = HyPEConfig(
     # (400k): on four block sets whose first reward option scored 0.53-0.78,
     # the one learned on 400k succeeded in 0.78-0.89 of test episodes.
     max_relearns=1,
+    # From pixels the gripper's readout can sit on the centroid of its U,
+    # 2.5 px below its box's centre; its (11, 11) mask then leaves its top
+    # rows, and the search from it finds them (RESULTS.md, pixel seed 4).
+    remnant_retries=2,
 )
 # The quick pusher shows the whole chain (gripper -> block -> reward) in ~3
 # minutes: the full preset's reward level on half its block budget and a
@@ -331,8 +335,11 @@ PUSHER_PIXELS_QUICK = {
 # The gripper is found from 2,000 random frames in ~15 s, so its search is
 # restarted while its F1 is below 0.8: a gripper found at a lower F1 can be
 # tracked a pixel or two off, and the block's search from it then finds the
-# rims its mask leaves (RESULTS.md, pixel seed 3).
-PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "discovery_primitive.restart_below": 0.8}
+# rims its mask leaves. The search from the gripper finds the block at F1
+# ~0.78, and the resting target (which it passes by) at ~0.25: that search is
+# restarted below 0.5 (RESULTS.md, pixel seeds 3-5).
+PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "discovery_primitive.restart_below": 0.8,
+                 "discovery_object.restart_below": 0.5}
 
 _PRESETS = {"breakout": (BREAKOUT_LOOP, BREAKOUT_LOOP_QUICK), "pusher": (PUSHER_LOOP, PUSHER_LOOP_QUICK)}
 

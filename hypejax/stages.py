@@ -301,34 +301,49 @@ def _discover_state(cfg, s, src_p, data, key) -> dict:
 
 
 def _discover_pixels(cfg, s, src_p, data, key) -> dict:
-    """The CMA-ES search of a CNN (Eqs. 1, 4), the learned objects masked."""
+    """The CMA-ES search of a CNN (Eqs. 1, 4), the learned objects masked. A
+    remnant found (``remnant_retries``) is masked as well and the search runs
+    again on a fresh key."""
     dconf = cfg.discovery_primitive if src_p.abstract else cfg.discovery_object
     # Every learned object is masked, the source among them: locate each once.
-    masked = tuple(o.perception for o in s.objects)
+    masked = [o.perception for o in s.objects]
+    owners = [o.name for o in s.objects]
+    labels = list(owners)
     pos = [pe.positions(p, data.obs) for p in masked]
     source = jnp.asarray(data.actions) if src_p.abstract else jnp.asarray(pos[s.source - 1])
-    res, p = disc.discover_masked(data.obs, source, dconf, key, masked, done=jnp.asarray(data.done),
-                                  mask_size=cfg.mask_size, masked_positions=pos)
-    found, extra = bool(res.found), {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}
-    if found and dconf.min_foreground > 0:
-        # The box that would be painted over as the object must hold some of
-        # it: a hollow sprite (the pusher's gripper) has no foreground at its centre.
-        half = tuple(max((int(m) - 1) // 2, 1) for m in cfg.mask_size)
-        on = disc.foreground_fraction(res.trajectory, data.obs, p.params["background"], rollouts.valid_steps(data.done),
-                                      radius=half)
-        extra["on_foreground"] = round(on, 4) if np.isfinite(on) else None
-        if on < dconf.min_foreground:  # NaN (a readout that never moves) is not judged
-            found = False
-            extra["off_object"] = True
-    if found and masked:
+    valid, rims = rollouts.valid_steps(data.done), []
+    for attempt in range(cfg.remnant_retries + 1):
+        k = key if attempt == 0 else jax.random.fold_in(key, attempt)
+        res, p = disc.discover_masked(data.obs, source, dconf, k, tuple(masked), done=jnp.asarray(data.done),
+                                      mask_size=cfg.mask_size, masked_positions=pos)
+        found, extra = bool(res.found), {"generations": int(res.best_loss.shape[0]), "loss": float(res.loss)}
+        if found and dconf.min_foreground > 0:
+            # The box that would be painted over as the object must hold some of
+            # it: a hollow sprite (the pusher's gripper) has no foreground at its centre.
+            half = tuple(max((int(m) - 1) // 2, 1) for m in cfg.mask_size)
+            on = disc.foreground_fraction(res.trajectory, data.obs, p.params["background"], valid, radius=half)
+            extra["on_foreground"] = round(on, 4) if np.isfinite(on) else None
+            if on < dconf.min_foreground:  # NaN (a readout that never moves) is not judged
+                found = False
+                extra["off_object"] = True
+        if not (found and masked):
+            break
         # A mask smaller than its object leaves rims of it in the frame, and
         # those move as the object does: an extractor that stays inside a
         # learned object's mask box is that object again, not a new one.
-        inside = remnant_fraction(pe.positions(p, data.obs), pos, cfg.mask_size, rollouts.valid_steps(data.done))
-        extra["inside_mask"] = {o.name: round(float(f), 4) for o, f in zip(s.objects, inside)}
-        if inside.max() > 0.5:
-            found = False
-            extra["remnant_of"] = s.objects[int(np.argmax(inside))].name
+        tar = pe.positions(p, data.obs)
+        inside = remnant_fraction(tar, pos, cfg.mask_size, valid)
+        extra["inside_mask"] = {n: round(float(f), 4) for n, f in zip(labels, inside)}
+        if inside.max() <= 0.5:
+            break
+        found, extra["remnant_of"] = False, owners[int(np.argmax(inside))]
+        if attempt == cfg.remnant_retries:
+            break
+        rims.append({"of": extra["remnant_of"], "f1": round(float(res.f1), 4)})
+        masked, owners, pos = masked + [p], owners + [extra["remnant_of"]], pos + [tar]
+        labels.append(f"{extra['remnant_of']} remnant {len(rims)}")
+    if rims:
+        extra["remnants_masked"] = rims
     return {"found": found, "f1": float(res.f1), "eps_f1": dconf.eps_f1, "name": f"obj{len(s.objects) + 1}",
             "perception": p, "extra": extra,
             "curves": {"best_loss": res.best_loss, "best_f1": res.best_f1, "mean_loss": res.mean_loss}}

@@ -463,6 +463,52 @@ def test_from_pixels_an_extractor_inside_a_learned_objects_mask_is_no_new_object
     assert [f for e, f in events if e == "discovery"][0]["inside_mask"]["obj1"] < 0.5
 
 
+def test_a_remnant_found_is_masked_and_the_source_searched_again(monkeypatch):
+    # remnant_retries: the rim found first is masked as part of the gripper
+    # (its box painted over too, at run time as well), and the search runs
+    # again on another key; a rim found on the last try is still no object.
+    from types import SimpleNamespace
+
+    env, params = envs.make("Pusher-pixels")
+    cfg = tiny_pusher(env_name="Pusher-pixels", perception="pixels", mask_size=(6, 11), remnant_retries=1)
+    ctx = stages.Context(env, params, cfg)
+    h = hierarchy.hierarchy(env.num_actions)
+    d = rollouts.scan(env, params, jax.random.key(0), 300, rollouts.RandomHolds(3.0), h)
+    grip = _IntensityCentroid(1.0 / 3.0)
+    state = stages.LoopState(hierarchy=h, data=(d,),
+                             objects=(stages.LearnedObject("obj1", "actions", 1, 0.9, pe.learned(grip, None)),))
+    bg = {"background": np.asarray(ex.background_frame(d.obs))}
+    rim, block = _Shifted(grip, (2.5, 0.0)), _IntensityCentroid(2.0 / 3.0)
+
+    def answers(*fns):
+        calls = []
+
+        def search(frames, source, config, key, masked, **kw):
+            fn = fns[len(calls)]
+            calls.append((key, masked, len(kw["masked_positions"])))
+            p = pe.learned(fn, bg)
+            return SimpleNamespace(found=True, f1=0.8, loss=-0.8, best_loss=np.zeros(3), best_f1=np.zeros(3),
+                                   mean_loss=np.zeros(3), trajectory=pe.positions(p, d.obs)), p
+        return search, calls
+
+    search, calls = answers(rim, block)
+    monkeypatch.setattr(disc, "discover_masked", search)
+    s2, events = stages.discover(ctx, state, jax.random.key(1))
+    log = [f for e, f in events if e == "discovery"][0]
+    assert s2.candidate is not None and s2.candidate.name == "obj2" and log["found"]
+    assert log["remnants_masked"] == [{"of": "obj1", "f1": 0.8}]
+    assert [n for _, _, n in calls] == [1, 2] and calls[1][1][1].extractor == rim
+    assert not np.array_equal(jax.random.key_data(calls[0][0]), jax.random.key_data(calls[1][0]))
+    assert set(log["inside_mask"]) == {"obj1", "obj1 remnant 1"}
+    search, calls = answers(rim, _Shifted(grip, (-2.5, 0.0)))
+    monkeypatch.setattr(disc, "discover_masked", search)
+    s3, events = stages.discover(ctx, state, jax.random.key(1))
+    log = [f for e, f in events if e == "discovery"][0]
+    assert len(calls) == 2 and s3.candidate is None and log["remnant_of"] == "obj1" and not log["found"]
+    with pytest.raises(ValueError, match="remnant_retries"):
+        tiny_pusher(remnant_retries=-1)
+
+
 def test_discovery_from_a_source_whose_options_cannot_join_the_chain_is_skipped(monkeypatch):
     # After the gripper's level H is a chain of depth 1: an object found from
     # the primitive actions would get options over them (level 1), which
