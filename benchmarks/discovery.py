@@ -41,6 +41,16 @@ frames) for reference: run in full, or extrapolated from 2 generations with
     python -m benchmarks.discovery --part b --quick   # ~7 min on a loaded 2-core CPU
     python -m benchmarks.discovery --part c --quick   # ~3 min (one seed)
 
+Part (d): the scene behind the learned objects
+(``extractors.background_frame`` with ``leave_out``: the per-pixel median
+over the frames no object's box covers) on T synthetic 84x84 frames with a
+few grey levels and one moving 11x11 box, against the same median in XLA
+(``jnp.nanmedian`` over the covered-as-NaN frames, jitted, per chunk of rows
+as ours: the implementation before 2026-12-18) and numpy's ``nanmedian`` on
+the whole array at once; the three answers are checked equal.
+
+    python -m benchmarks.discovery --part d           # T = 20k and 100k
+
 Peers need the ``bench`` extra (torch, cma).
 """
 
@@ -645,12 +655,53 @@ def _child_main(args) -> None:
     print("RESULT " + json.dumps(r), flush=True)
 
 
-PARTS = {"a": part_a, "b": part_b, "c": part_c}
+
+
+def part_d(quick: bool = False) -> None:
+    from hypejax import extractors as ex
+
+    print("## Part (d): the background median behind a learned object (84x84 frames)\n")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}, "
+          f"numpy {np.__version__}\n")
+    print("| T frames | ours (numpy selection, chunks of rows) s | XLA jnp.nanmedian (chunks) s | numpy nanmedian "
+          "(whole) s | XLA / ours | equal |")
+    print("|---|---|---|---|---|---|")
+    size = (11, 11)
+
+    @jax.jit
+    def xla_rows(frames, positions, row0):
+        rows = row0.astype(jnp.float32) + jnp.arange(frames.shape[1], dtype=jnp.float32)
+        cov = ex._covered(positions, rows, jnp.arange(frames.shape[2], dtype=jnp.float32), size)
+        return jnp.nanmedian(jnp.where(cov, jnp.nan, frames.astype(jnp.float32)), axis=0)
+
+    for T in ((5_000,) if quick else (20_000, 100_000)):
+        rng = np.random.default_rng(0)
+        frames = (rng.integers(0, 4, (T, 84, 84)) / 3.0).astype(np.float32)
+        pos = np.stack([rng.uniform(0, 84, T), rng.uniform(0, 84, T)], 1).astype(np.float32)[:, None]
+        t = time.perf_counter()
+        ours = np.asarray(ex.background_frame(frames, leave_out=pos, size=size))
+        t_ours = time.perf_counter() - t
+        R = max(1, min(8, (1 << 28) // (4 * T * 84)))
+        xla_rows(jnp.asarray(frames[:8, :R]), jnp.asarray(pos[:8]), jnp.int32(0)).block_until_ready()  # compile
+        t = time.perf_counter()
+        xla = np.concatenate([np.asarray(xla_rows(jnp.asarray(frames[:, r:r + R]), jnp.asarray(pos), jnp.int32(r)))
+                              for r in range(0, 84, R)])
+        t_xla = time.perf_counter() - t
+        t = time.perf_counter()
+        rows, cols = np.arange(84, dtype=np.float32), np.arange(84, dtype=np.float32)
+        cov = np.asarray(ex._covered(jnp.asarray(pos), jnp.asarray(rows), jnp.asarray(cols), size))
+        whole = np.nanmedian(np.where(cov, np.float32(np.nan), frames), axis=0)
+        t_np = time.perf_counter() - t
+        same = np.array_equal(ours, xla) and np.array_equal(ours, whole)
+        print(f"| {T:,} | {t_ours:.1f} | {t_xla:.1f} | {t_np:.1f} | {t_xla / t_ours:.0f}x | {same} |", flush=True)
+
+
+PARTS = {"a": part_a, "b": part_b, "c": part_c, "d": part_d}
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--part", choices=["a", "b", "c", "all"], default="all")
+    ap.add_argument("--part", choices=["a", "b", "c", "d", "all"], default="all")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     # Internal: one part (c) discovery in this (fresh) process.
     ap.add_argument("--child", choices=["paddle", "ball", "torch"], help=argparse.SUPPRESS)
@@ -662,7 +713,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.child:
         _child_main(args)
         return
-    names = ["a", "b", "c"] if args.part == "all" else [args.part]
+    names = ["a", "b", "c", "d"] if args.part == "all" else [args.part]
     for name in names:
         try:
             PARTS[name](quick=args.quick)
