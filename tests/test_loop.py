@@ -432,6 +432,20 @@ class _Shifted:
         return self.base(params, obs) + jnp.asarray(self.offset, jnp.float32)
 
 
+def _gripper_learned_from_pixels(**changes):
+    """(ctx, state, data, gripper extractor, its params) after the gripper
+    level from pixels: 300 random frames, obj1 the 1/3-intensity centroid."""
+    env, params = envs.make("Pusher-pixels")
+    ctx = stages.Context(env, params, tiny_pusher(env_name="Pusher-pixels", perception="pixels", mask_size=(6, 11),
+                                                  **changes))
+    h = hierarchy.hierarchy(env.num_actions)
+    d = rollouts.scan(env, params, jax.random.key(0), 300, rollouts.RandomHolds(3.0), h)
+    grip = _IntensityCentroid(1.0 / 3.0)
+    state = stages.LoopState(hierarchy=h, data=(d,),
+                             objects=(stages.LearnedObject("obj1", "actions", 1, 0.9, pe.learned(grip, None)),))
+    return ctx, state, d, grip, {"background": np.asarray(ex.background_frame(d.obs))}
+
+
 def test_from_pixels_an_extractor_inside_a_learned_objects_mask_is_no_new_object(monkeypatch):
     # A mask smaller than its object leaves rims that move as the object does,
     # so a search from the actions can lock onto the gripper again. The stage
@@ -439,15 +453,7 @@ def test_from_pixels_an_extractor_inside_a_learned_objects_mask_is_no_new_object
     # keeps one that tracks another object.
     from types import SimpleNamespace
 
-    env, params = envs.make("Pusher-pixels")
-    cfg = tiny_pusher(env_name="Pusher-pixels", perception="pixels", mask_size=(6, 11))
-    ctx = stages.Context(env, params, cfg)
-    h = hierarchy.hierarchy(env.num_actions)
-    d = rollouts.scan(env, params, jax.random.key(0), 300, rollouts.RandomHolds(3.0), h)
-    grip = _IntensityCentroid(1.0 / 3.0)
-    state = stages.LoopState(hierarchy=h, data=(d,),
-                             objects=(stages.LearnedObject("obj1", "actions", 1, 0.9, pe.learned(grip, None)),))
-    bg = {"background": np.asarray(ex.background_frame(d.obs))}
+    ctx, state, d, grip, bg = _gripper_learned_from_pixels()
     found = lambda fn: (lambda *a, **k: (SimpleNamespace(found=True, f1=0.8, loss=-0.8, best_loss=np.zeros(3),
                                                          best_f1=np.zeros(3), mean_loss=np.zeros(3),
                                                          trajectory=pe.positions(pe.learned(fn, bg), d.obs)),
@@ -469,15 +475,7 @@ def test_a_remnant_found_is_masked_and_the_source_searched_again(monkeypatch):
     # again on another key; a rim found on the last try is still no object.
     from types import SimpleNamespace
 
-    env, params = envs.make("Pusher-pixels")
-    cfg = tiny_pusher(env_name="Pusher-pixels", perception="pixels", mask_size=(6, 11), remnant_retries=1)
-    ctx = stages.Context(env, params, cfg)
-    h = hierarchy.hierarchy(env.num_actions)
-    d = rollouts.scan(env, params, jax.random.key(0), 300, rollouts.RandomHolds(3.0), h)
-    grip = _IntensityCentroid(1.0 / 3.0)
-    state = stages.LoopState(hierarchy=h, data=(d,),
-                             objects=(stages.LearnedObject("obj1", "actions", 1, 0.9, pe.learned(grip, None)),))
-    bg = {"background": np.asarray(ex.background_frame(d.obs))}
+    ctx, state, d, grip, bg = _gripper_learned_from_pixels(remnant_retries=1)
     rim, block = _Shifted(grip, (2.5, 0.0)), _IntensityCentroid(2.0 / 3.0)
 
     def answers(*fns):
