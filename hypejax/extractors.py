@@ -518,7 +518,7 @@ def background_frame(
     cols = jnp.arange(W, dtype=jnp.float32)
     parts = []
     # numpy's median selects (introselect, O(T) a pixel); XLA's CPU median
-    # sorts, ~50x slower on a 100k-frame recording (minutes a call).
+    # sorts every pixel's T values (BENCHMARKS.md, the background median).
     for r in range(0, H, rows_per_chunk):
         x = np.asarray(frames[:, r:r + rows_per_chunk]).astype(np.float32)
         if pos is None:
