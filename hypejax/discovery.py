@@ -79,6 +79,7 @@ __all__ = [
     "DiscoveryResult",
     "PADDLE_SEARCH",
     "discover_masked",
+    "learned_template",
     "foreground_fraction",
     "BALL_SEARCH",
     "REWARD_PARTNER_SEARCH",
@@ -146,6 +147,16 @@ class DiscoveryConfig:
             frame's foreground within this many px
             (:func:`hypejax.extractors.refine_on_foreground`; 0 = off). Not
             used inside the search: the loss sees the CNN's own readout.
+        match_radius: > 0: the found object's appearance (the median of the
+            frame's foreground about its readout,
+            :func:`hypejax.extractors.object_template`) is kept, its readout
+            moved at run time to where that appearance fits best within this
+            many px (:func:`hypejax.extractors.match_template`), and later
+            searches and extractors paint over its sprite instead of the
+            ``mask_size`` box (0 = off). A CNN's readout is pulled off its
+            object by another that touches it, and a box wider than the
+            object paints over part of the other; the sprite at the matched
+            place paints over the object only. Not used inside the search.
         change_weight: with given changes, the score is F_beta = (1 + b^2) P R
             / (b^2 R + P), b = change_weight, P the fraction of changes at
             which the source is near the candidate and R the fraction of near
@@ -199,6 +210,7 @@ class DiscoveryConfig:
     foreground_input: bool = False
     unsteady: float = 0.0
     refine: int = 0
+    match_radius: int = 0
     algorithm: str = "cma_es"
     population: int = 24
     generations: int = 40
@@ -228,8 +240,10 @@ class DiscoveryConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"DiscoveryConfig.{name} must be an int >= {lo}, got {v!r}")
-        if not isinstance(self.refine, (int, np.integer)) or isinstance(self.refine, bool) or self.refine < 0:
-            raise ValueError(f"DiscoveryConfig.refine must be an int >= 0 (px), got {self.refine!r}")
+        for name in ("refine", "match_radius"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0 (px), got {v!r}")
         if not isinstance(self.restarts, (int, np.integer)) or self.restarts < 0:
             raise ValueError(f"DiscoveryConfig.restarts must be an int >= 0, got {self.restarts!r}")
         if not isinstance(self.f1_tolerance, int) or self.f1_tolerance < 0:
@@ -256,8 +270,12 @@ class DiscoveryConfig:
             raise ValueError(f"DiscoveryConfig.std_init must be > 0, got {self.std_init}")
         for name in ("target_f1", "restart_below"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1):
+            if v is None:
+                continue
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not 0 < v <= 1:
                 raise ValueError(f"DiscoveryConfig.{name} must be in (0, 1] or None, got {v!r}")
+            object.__setattr__(self, name, float(v))  # numpy scalars too; one hash and JSON form
         if self.activity_radius is not None and not (self.activity_radius > 0):
             raise ValueError(f"DiscoveryConfig.activity_radius must be > 0 or None, got {self.activity_radius}")
 
@@ -637,6 +655,7 @@ def discover(
     done: jax.Array | None = None,
     mask_positions: jax.Array | None = None,
     mask_size: tuple[int, int] | int = (6, 11),
+    mask_stencils: Any = None,
     background: jax.Array | float | str = "median",
     init_params: Any = None,
     changes: jax.Array | None = None,
@@ -657,6 +676,9 @@ def discover(
             objects, masked out of every frame first (Sec. III.A) so they are
             not found again. Include the source object itself.
         mask_size: (height, width) px of the masked box.
+        mask_stencils: optional bool[M, h, w] sprites of the M masked
+            objects, painted instead of the box
+            (:func:`hypejax.extractors.mask_objects`).
         background: fill of the masked box: ``"median"`` (the per-pixel
             temporal median of the frames), a scalar or an [H, W] image.
         init_params: optional extractor params for the first run's mean
@@ -703,9 +725,10 @@ def discover(
         if mask_positions is None:
             mask_positions = np.zeros((T, 0, 2), np.float32)
         if config.unsteady > 0:
-            region = ex.unsteady_pixels(frames, mask_positions, mask_size, bg, config.unsteady)
+            region = ex.unsteady_pixels(frames, mask_positions, mask_size, bg, config.unsteady,
+                                        stencils=mask_stencils)
         x = ex.preprocess_masked(frames, mask_positions, mask_size, bg, ecfg, subtract=config.foreground_input,
-                                 region=region)
+                                 region=region, stencils=mask_stencils)
         _, e_all, src = prepare_search(None, source, ecfg, abstract)
     else:
         x, e_all, src = prepare_search(jnp.asarray(frames), source, ecfg, abstract)
@@ -962,7 +985,8 @@ def discover_masked(
     ``frames`` [T, H, W]; ``source`` as in :func:`discover`;
     ``masked_positions``: their positions on ``frames`` (f32[T, 2] each) when
     the caller has them already, else located here; ``changes`` as in
-    :func:`discover`."""
+    :func:`discover`. Masked objects with a template (``match_radius``) are
+    painted over as their sprites (:func:`hypejax.perception.mask_stencils`)."""
     frames = ex.frames_view(frames)
     if masked_positions is None:
         masked_positions = [pe.positions(p, frames) for p in masked]
@@ -970,11 +994,13 @@ def discover_masked(
     # The scene behind the learned objects: random play can pin an object in
     # one place for most frames, and a plain median would paint it back in.
     bg = ex.background_frame(frames, leave_out=pos, size=tuple(mask_size))
-    res = discover(frames, source, config, key, done=done, mask_positions=pos, mask_size=tuple(mask_size),
-                   background=bg, changes=changes, verbose=False)
+    sprites = pe.mask_stencils([p.params for p in masked], tuple(mask_size)) if masked else None
+    stencils, paint_at = (None, pos) if sprites is None else (sprites[0], pos - sprites[1][None])
+    res = discover(frames, source, config, key, done=done, mask_positions=paint_at, mask_size=tuple(mask_size),
+                   mask_stencils=stencils, background=bg, changes=changes, verbose=False)
     fn = pe.MaskedExtractor(config=config.extractor, masks=tuple(p.extractor for p in masked),
                             mask_size=tuple(mask_size), refine=int(config.refine),
-                            subtract=bool(config.foreground_input))
+                            subtract=bool(config.foreground_input), match_radius=int(config.match_radius))
     # At run time the found object is left out too, so that its refinement
     # and foreground test see it wherever it rests.
     found = jnp.asarray(res.trajectory, jnp.float32)[:, None]
@@ -983,4 +1009,32 @@ def discover_masked(
     params = {"net": res.params, "masks": {str(i): p.params for i, p in enumerate(masked)}, "background": scene}
     if res.region is not None:
         params["region"] = np.asarray(res.region, np.uint8)
+    if config.match_radius:
+        params["template"] = learned_template(frames, fn, params, tuple(mask_size))
     return res, pe.learned(fn, params)
+
+
+def learned_template(frames: Any, fn: pe.MaskedExtractor, params: dict, mask_size: tuple,
+                     max_frames: int = 20_000, align: int = 2) -> np.ndarray:
+    """A learned object's appearance, f32[h, w]
+    (:func:`hypejax.extractors.object_template`), about the run-time readout
+    of ``fn`` with ``params`` before matching, on up to ``max_frames``
+    evenly spaced frames of ``frames`` [T, H, W]; the patch is the
+    ``mask_size`` box (rounded up to odd sizes) and 2 px more each side.
+
+    A readout that jitters by a pixel (a pooled CNN's lies on half pixels,
+    and rounds either way) blurs the median's edges, and a sprite short of
+    an edge pixel leaves a rim that moves with the object. So the patches are
+    aligned to the template ``align`` times (each frame's best shift within
+    ``fn.match_radius``, :func:`hypejax.extractors.match_template`) and the
+    median taken again."""
+    T = frames.shape[0]
+    idx = np.unique(np.linspace(0, T - 1, min(T, max_frames)).astype(np.int64))
+    sub = np.asarray(frames[idx])
+    read = pe.positions(pe.learned(dataclasses.replace(fn, match_radius=0), params), sub)
+    size = tuple((int(m) // 2) * 2 + 5 for m in mask_size)
+    t = ex.object_template(sub, read, params["background"], size)
+    for _ in range(align if fn.match_radius else 0):
+        at = np.asarray(ex.match_template(sub, params["background"], read, t, int(fn.match_radius)))
+        t = ex.object_template(sub, at - np.asarray(ex.template_centre(t)), params["background"], size)
+    return t

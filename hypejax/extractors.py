@@ -66,9 +66,14 @@ __all__ = [
     "heatmaps",
     "readout",
     "refine_on_foreground",
+    "object_template",
+    "template_stencil",
+    "template_centre",
+    "match_template",
     "apply_extractor",
     "apply_preprocessed",
     "mask_objects",
+    "stack_stencils",
     "background_frame",
     "preprocess_masked",
     "paint",
@@ -443,6 +448,152 @@ def refine_on_foreground(
     return jax.vmap(one)(fgp, base, p, pos)
 
 
+# ------------------------------------------------------------------ appearance
+def _odd_size(size: Any, name: str = "size") -> tuple[int, int]:
+    h, w = _box_size(size)
+    if h % 2 == 0 or w % 2 == 0:
+        raise ValueError(f"{name} must be odd on both axes (a centre pixel), got {(h, w)}")
+    return h, w
+
+
+def _foreground(frames: jax.Array, background: jax.Array) -> jax.Array:
+    """f32 frame - background in [0, 1] intensity units."""
+    s = pixel_scale(frames.dtype)
+    return (frames.astype(jnp.float32) - jnp.asarray(background, jnp.float32)) * s
+
+
+@partial(jax.jit, static_argnames=("size",))
+def _patches(frames, background, base, size):
+    h, w = size
+    fg = jnp.pad(_foreground(frames, background), ((0, 0), (h, h), (w, w)))
+    return jax.vmap(lambda f, b: lax.dynamic_slice(f, (b[0] + h - h // 2, b[1] + w - w // 2), (h, w)))(fg, base)
+
+
+def object_template(
+    frames: Any,
+    positions: Any,
+    background: Any,
+    size: tuple[int, int] | int,
+    valid: Any = None,
+    max_frames: int = 20_000,
+    chunk: int = 4096,
+) -> np.ndarray:
+    """An object's appearance from its track: f32[h, w], the per-pixel median
+    of ``frame - background`` (in [0, 1] intensity units) over the (h, w)
+    patches centred on ``round(positions)``.
+
+    The median over many frames keeps what moves with the readout (the
+    object) and drops what is beside it only sometimes (another object it
+    touches). ``frames`` [T, H, W]; ``positions`` f32[T, 2] px (NaN: not
+    used); ``background`` [H, W] the scene behind the object; ``size`` odd
+    (h, w) px; ``valid`` optional bool[T] frames to use; at most
+    ``max_frames`` of them, evenly spaced. Pixels off the screen count as
+    background.
+    """
+    frames = frames_view(frames)
+    T, H, W = frames.shape
+    size = _odd_size(size)
+    pos = np.asarray(positions, np.float32)
+    if pos.shape != (T, 2):
+        raise ValueError(f"positions must have shape [T={T}, 2], got {pos.shape}")
+    bg = jnp.asarray(background)
+    if bg.shape != (H, W):
+        raise ValueError(f"background must be an [H, W] = {(H, W)} image, got shape {bg.shape}")
+    ok = np.all(np.isfinite(pos), axis=1)
+    if valid is not None:
+        ok &= np.asarray(valid, bool)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        raise ValueError("object_template needs a frame with a finite position")
+    idx = np.unique(idx[np.linspace(0, idx.size - 1, min(idx.size, int(max_frames))).astype(np.int64)])
+    base = np.round(pos[idx]).astype(np.int32)
+    base = np.clip(base, 0, np.array([H - 1, W - 1]))
+    parts = [np.asarray(_patches(jnp.asarray(frames[idx[t:t + chunk]]), bg, jnp.asarray(base[t:t + chunk]), size))
+             for t in range(0, idx.size, chunk)]
+    return np.median(np.concatenate(parts, axis=0), axis=0).astype(np.float32)
+
+
+def template_stencil(template: Any, tol: float = 4.0 / 255.0) -> jax.Array:
+    """bool[h, w]: the template's object pixels, where its foreground's
+    magnitude is at least a quarter of its largest one (and above ``tol``)."""
+    a = jnp.abs(jnp.asarray(template, jnp.float32))
+    return a >= jnp.maximum(tol, 0.25 * jnp.max(a))
+
+
+def _bounding_box(mask: jax.Array) -> jax.Array:
+    """bool[h, w]: the smallest box holding every True pixel of ``mask``."""
+    def span(a):
+        return (jnp.cumsum(a) > 0) & (jnp.cumsum(a[::-1])[::-1] > 0)
+    return span(mask.any(axis=1))[:, None] & span(mask.any(axis=0))[None, :]
+
+
+def template_centre(template: Any) -> jax.Array:
+    """f32[2]: the centroid (row, col) of the template's object pixels
+    (:func:`template_stencil`) relative to its centre pixel, px."""
+    t = jnp.asarray(template, jnp.float32)
+    h, w = t.shape
+    m = template_stencil(t).astype(jnp.float32)
+    tot = jnp.maximum(m.sum(), 1.0)
+    r = jnp.sum(m.sum(axis=1) * (jnp.arange(h) - h // 2)) / tot
+    c = jnp.sum(m.sum(axis=0) * (jnp.arange(w) - w // 2)) / tot
+    return jnp.stack([r, c])
+
+
+def match_template(
+    frames: jax.Array, background: jax.Array, positions: jax.Array, template: Any, radius: int
+) -> jax.Array:
+    """Readouts moved to where the object's appearance fits best.
+
+    A CNN's readout is pulled off an object by what touches it (the pusher's
+    block beside the gripper). The template (:func:`object_template`) is
+    compared with ``frame - background`` at every whole-pixel shift of up to
+    ``radius`` px about ``round(positions)`` (the sum of absolute
+    differences over the bounding box of the template's object pixels, so a
+    neighbour outside that box adds nothing where the object fits; the
+    smaller shift wins a tie), and the readout becomes
+    the centroid of the object's pixels placed there
+    (:func:`template_centre`).
+
+    Args:
+        frames: [N, H, W] frames (integer frames are divided by 255).
+        background: [H, W] the scene behind the object, same units.
+        positions: f32[N, 2] (row, col) px readouts; NaN stays NaN.
+        template: f32[h, w], h and w odd.
+        radius: the largest shift in px on each axis (>= 1).
+
+    Returns:
+        f32[N, 2] (row, col) px.
+    """
+    frames = check_frames(frames)
+    t = jnp.asarray(template, jnp.float32)
+    if t.ndim != 2 or t.shape[0] % 2 == 0 or t.shape[1] % 2 == 0:
+        raise ValueError(f"template must be f32[h, w] with h and w odd, got shape {t.shape}")
+    R = int(radius)
+    if R < 1:
+        raise ValueError(f"radius must be an int >= 1 (px), got {radius!r}")
+    h, w = t.shape
+    _, H, W = frames.shape
+    P = max(h, w) + R
+    fg = jnp.pad(_foreground(frames, background), ((0, 0), (P, P), (P, P)))
+    pos = jnp.asarray(positions, jnp.float32)
+    ok = jnp.all(jnp.isfinite(pos), axis=-1)
+    q = jnp.clip(jnp.round(jnp.where(ok[:, None], pos, 0.0)), 0, jnp.array([H - 1, W - 1])).astype(jnp.int32)
+    d = jnp.arange(-R, R + 1)
+    tie = 1e-6 * (d[:, None] ** 2 + d[None, :] ** 2)
+    box = _bounding_box(template_stencil(t)).astype(jnp.float32)
+
+    def one(f, b):
+        win = lax.dynamic_slice(f, (b[0] + P - h // 2 - R, b[1] + P - w // 2 - R), (h + 2 * R, w + 2 * R))
+        cost = jnp.stack([jnp.stack([jnp.sum(box * jnp.abs(lax.dynamic_slice(win, (i, j), (h, w)) - t))
+                                     for j in range(2 * R + 1)]) for i in range(2 * R + 1)]) + tie
+        k = jnp.argmin(cost)
+        return jnp.stack([d[k // (2 * R + 1)], d[k % (2 * R + 1)]]).astype(jnp.float32)
+
+    shift = jax.vmap(one)(fg, q)
+    out = q.astype(jnp.float32) + shift + template_centre(t)[None]
+    return jnp.where(ok[:, None], out, jnp.nan)
+
+
 def _map_chunks(fn: Callable[[jax.Array], jax.Array], x: jax.Array, chunk: int) -> jax.Array:
     """fn over the leading axis of x in chunks of ``chunk`` (lax.map): bounded memory."""
     T = x.shape[0]
@@ -563,8 +714,9 @@ def preprocess_masked(
     *,
     subtract: bool = False,
     region: Any = None,
+    stencils: Any = None,
 ) -> jax.Array:
-    """``preprocess(mask_objects(frames, positions, size, background), config)``
+    """``preprocess(mask_objects(frames, positions, size, background, stencils), config)``
     in jitted chunks of ``chunk`` frames: f32[T, H // pool, W // pool]. The
     masked frames never exist at full size, so a long recording (numpy or
     JAX, [T, H, W]) costs its pooled size only; ``positions`` f32[T, M, 2].
@@ -578,15 +730,15 @@ def preprocess_masked(
     if (subtract or region is not None) and bg.shape != tuple(frames.shape[1:]):
         raise ValueError(f"subtract and region need an [H, W] background image, got shape {bg.shape}")
     reg = None if region is None else _check_region(region, frames.shape[1:])
-    size = _box_size(size)
+    size, st = _box_size(size), _check_stencils(stencils, pos.shape[1])
     return jnp.concatenate([_preprocess_masked_jit(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]),
-                                                   size, bg, config, bool(subtract), reg)
+                                                   size, bg, config, bool(subtract), reg, st)
                             for t in range(0, T, chunk)], axis=0)
 
 
 @partial(jax.jit, static_argnames=("size", "config", "subtract"))
-def _preprocess_masked_jit(frames, positions, size, background, config, subtract=False, region=None):
-    return preprocess(paint(mask_objects(frames, positions, size, background), region, background), config,
+def _preprocess_masked_jit(frames, positions, size, background, config, subtract=False, region=None, stencils=None):
+    return preprocess(paint(mask_objects(frames, positions, size, background, stencils), region, background), config,
                       background if subtract else None)
 
 
@@ -624,6 +776,45 @@ def _covered(positions: jax.Array, rows: jax.Array, cols: jax.Array, size: tuple
 _covered_rows = jax.jit(_covered, static_argnames=("size",))
 
 
+def _covered_stencil(positions: jax.Array, rows: jax.Array, cols: jax.Array, stencils: jax.Array) -> jax.Array:
+    """bool[T, R, C]: pixel (rows[r], cols[c]) is one of some object's
+    stencil pixels; stencil m (bool[h, w], h and w odd) has its centre pixel
+    on round(positions[:, m]). NaN positions cover nothing."""
+    M, h, w = stencils.shape
+    c = jnp.round(positions)
+    ok = jnp.all(jnp.isfinite(c), axis=-1)[..., None]  # [T, M, 1]
+    dr = rows[None, None, :] - jnp.where(ok, c[..., 0:1], -1e4) + h // 2  # [T, M, R]: stencil row of pixel row r
+    dc = cols[None, None, :] - jnp.where(ok, c[..., 1:2], -1e4) + w // 2
+    inr, inc = (dr >= 0) & (dr < h), (dc >= 0) & (dc < w)
+    ir, ic = jnp.clip(dr, 0, h - 1).astype(jnp.int32), jnp.clip(dc, 0, w - 1).astype(jnp.int32)
+    hit = stencils[jnp.arange(M)[None, :, None, None], ir[:, :, :, None], ic[:, :, None, :]]
+    return jnp.any(hit & inr[:, :, :, None] & inc[:, :, None, :], axis=1)
+
+
+def _check_stencils(stencils: Any, M: int) -> jax.Array | None:
+    """``stencils`` as bool[M, h, w] (h, w odd), or None."""
+    if stencils is None:
+        return None
+    st = jnp.asarray(stencils).astype(bool)
+    if st.ndim != 3 or st.shape[0] != M or st.shape[1] % 2 == 0 or st.shape[2] % 2 == 0:
+        raise ValueError(f"stencils must be bool[M={M}, h, w] with h and w odd, got shape {st.shape}")
+    return st
+
+
+def stack_stencils(stencils: Any) -> jax.Array:
+    """bool[M, h, w]: M stencils (each bool[h_m, w_m], odd sizes) padded
+    about their centre pixels to the largest height and width."""
+    st = [jnp.asarray(x).astype(bool) for x in stencils]
+    if not st:
+        raise ValueError("stack_stencils needs at least one stencil")
+    for x in st:
+        if x.ndim != 2:
+            raise ValueError(f"a stencil must be bool[h, w], got shape {x.shape}")
+        _odd_size(x.shape, "a stencil's shape")
+    h, w = max(x.shape[0] for x in st), max(x.shape[1] for x in st)
+    return jnp.stack([jnp.pad(x, (((h - x.shape[0]) // 2,) * 2, ((w - x.shape[1]) // 2,) * 2)) for x in st])
+
+
 def _fill(frames: jax.Array, where: jax.Array, background: Any) -> jax.Array:
     """``frames`` [T, H, W] with ``background`` ([H, W] or a scalar) where
     ``where`` (bool, broadcast to [T, H, W]) holds; same dtype."""
@@ -657,10 +848,12 @@ def unsteady_pixels(
     fraction: float,
     tol: float = 2.0 / 255.0,
     chunk: int = 4096,
+    stencils: Any = None,
 ) -> np.ndarray:
     """bool[H, W]: pixels that differ from ``background`` in at least
     ``fraction`` of ``frames`` once the learned objects (``positions``
-    f32[T, M, 2], ``size`` (h, w) boxes) are painted over.
+    f32[T, M, 2], ``size`` (h, w) boxes or their ``stencils`` as in
+    :func:`mask_objects`) are painted over.
 
     A moving object covers any one pixel in few frames; what differs from
     the scene in many is no such object: a score display, a hole left in a
@@ -675,17 +868,17 @@ def unsteady_pixels(
     bg = jnp.asarray(background)
     if bg.shape != (H, W):
         raise ValueError(f"background must be an [H, W] = {(H, W)} image, got shape {bg.shape}")
-    size = _box_size(size)
+    size, st = _box_size(size), _check_stencils(stencils, pos.shape[1])
     count = np.zeros((H, W), np.int64)
     for t in range(0, T, chunk):
         count += np.asarray(_count_off(jnp.asarray(frames[t:t + chunk]), jnp.asarray(pos[t:t + chunk]), size, bg,
-                                       jnp.float32(tol / pixel_scale(frames.dtype))))
+                                       jnp.float32(tol / pixel_scale(frames.dtype)), st))
     return count >= fraction * T
 
 
 @partial(jax.jit, static_argnames=("size",))
-def _count_off(frames, positions, size, background, tol):
-    m = mask_objects(frames, positions, size, background).astype(jnp.float32)
+def _count_off(frames, positions, size, background, tol, stencils=None):
+    m = mask_objects(frames, positions, size, background, stencils).astype(jnp.float32)
     return jnp.sum(jnp.abs(m - background.astype(jnp.float32)[None]) > tol, axis=0, dtype=jnp.int32)
 
 
@@ -694,6 +887,7 @@ def mask_objects(
     positions: jax.Array,
     size: tuple[int, int] | int,
     background: jax.Array | float = 0.0,
+    stencils: Any = None,
 ) -> jax.Array:
     """Remove already-learned objects from frames (Sec. III.A, last paragraph).
 
@@ -712,9 +906,14 @@ def mask_objects(
         size: (height, width) of the masked box, in pixels, centred on the
             position (rounded to the nearest pixel grid); an int for a square.
         background: a scalar or an [H, W] image.
+        stencils: optional bool[M, h, w] (h, w odd): object m's own pixels
+            (e.g. :func:`template_stencil`), its centre pixel on
+            ``round(positions[:, m])``, painted instead of the box (``size``
+            is then not used): a box wider than the object also paints over
+            the part of another object that touches it.
 
     Returns:
-        frames with the boxes replaced by ``background``.
+        frames with the boxes (or stencils) replaced by ``background``.
     """
     frames = check_frames(frames)
     positions = jnp.asarray(positions, jnp.float32)
@@ -723,5 +922,7 @@ def mask_objects(
     T, H, W = frames.shape
     if positions.ndim != 3 or positions.shape[0] != T or positions.shape[2] != 2:
         raise ValueError(f"positions must have shape [T={T}, M, 2], got {positions.shape}")
-    box = _covered(positions, jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), _box_size(size))
+    rows, cols = jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32)
+    st = _check_stencils(stencils, positions.shape[1])
+    box = _covered(positions, rows, cols, _box_size(size)) if st is None else _covered_stencil(positions, rows, cols, st)
     return _fill(frames, box, background)

@@ -34,6 +34,7 @@ __all__ = [
     "primitive_actions",
     "locate",
     "MaskedExtractor",
+    "mask_stencils",
     "positions",
     "heatmap",
 ]
@@ -143,8 +144,14 @@ class MaskedExtractor:
     the frame minus the background (``DiscoveryConfig.foreground_input``).
     ``refine``: > 0 moves the CNN's readout to the centroid of the (masked)
     frame's foreground within ``refine`` px
-    (:func:`hypejax.extractors.refine_on_foreground`); 0 keeps it. Frozen and
-    hashable, so equal extractors share compiled code.
+    (:func:`hypejax.extractors.refine_on_foreground`); 0 keeps it.
+    ``match_radius``: > 0 and a ``"template"`` (f32[h, w], the object's
+    appearance, :func:`hypejax.extractors.object_template`) in params: the
+    readout then moves to where the template fits best within that many px
+    (:func:`hypejax.extractors.match_template`). A masked object with a
+    template is painted over as its sprite, not as the ``mask_size`` box
+    (:func:`mask_stencils`). Frozen and hashable, so equal extractors share
+    compiled code.
     """
 
     config: ex.ExtractorConfig = ex.ExtractorConfig()
@@ -152,12 +159,19 @@ class MaskedExtractor:
     mask_size: tuple = (6, 11)
     refine: int = 0
     subtract: bool = False
+    match_radius: int = 0
 
     def view(self, params: Any, frames: jax.Array, pts: jax.Array | None) -> jax.Array:
         """Frames [N, H, W] as the CNN's input sees them before scaling: the
         masked objects at ``pts`` f32[N, M, 2] and the region painted over."""
         if self.masks:
-            frames = ex.mask_objects(frames, pts, tuple(self.mask_size), params["background"])
+            sprites = mask_stencils([params["masks"][str(i)] for i in range(len(self.masks))], self.mask_size)
+            if sprites is None:
+                frames = ex.mask_objects(frames, pts, tuple(self.mask_size), params["background"])
+            else:
+                stencils, anchors = sprites
+                frames = ex.mask_objects(frames, pts - anchors[None], tuple(self.mask_size), params["background"],
+                                         stencils)
         return ex.paint(frames, params.get("region"), params["background"])
 
     def inputs(self, params: Any, frames: jax.Array) -> jax.Array:
@@ -174,7 +188,32 @@ class MaskedExtractor:
         pos = ex.apply_preprocessed(params["net"], self.inputs(params, frame), self.config)
         if self.refine:
             pos = ex.refine_on_foreground(frame, params["background"], pos, self.refine)
+        if self.match_radius and "template" in params:
+            pos = ex.match_template(frame, params["background"], pos, params["template"], self.match_radius)
         return pos[0]
+
+
+def mask_stencils(mask_params: list, mask_size: tuple) -> tuple[jax.Array, jax.Array] | None:
+    """How learned objects are painted over, from their perceptions' params:
+    ``(stencils bool[M, h, w], anchors f32[M, 2])`` when any of them has a
+    ``"template"`` (its sprite, :func:`hypejax.extractors.template_stencil`,
+    whose centre pixel sits at ``round(position - anchor)``; the anchor is the
+    sprite's centroid, :func:`hypejax.extractors.template_centre`), else
+    None: every object is its ``mask_size`` box. Beside sprites an object
+    without a template is the box of ``mask_size`` (rounded up to odd sizes)
+    on the nearest pixel."""
+    if not any(isinstance(p, dict) and "template" in p for p in mask_params):
+        return None
+    h, w = ((int(m) // 2) * 2 + 1 for m in mask_size)
+    stencils, anchors = [], []
+    for p in mask_params:
+        if isinstance(p, dict) and "template" in p:
+            stencils.append(ex.template_stencil(p["template"]))
+            anchors.append(ex.template_centre(p["template"]))
+        else:
+            stencils.append(jnp.ones((h, w), bool))
+            anchors.append(jnp.zeros((2,), jnp.float32))
+    return ex.stack_stencils(stencils), jnp.stack(anchors)
 
 
 def positions(perception: Perception, obs: Any, chunk: int = 256) -> np.ndarray:

@@ -337,9 +337,14 @@ PUSHER_PIXELS_QUICK = {
 # tracked a pixel or two off, and the block's search from it then finds the
 # rims its mask leaves. The search from the gripper finds the block at F1
 # ~0.78, and the resting target (which it passes by) at ~0.25: that search is
-# restarted below 0.5 (RESULTS.md, pixel seeds 3-5).
+# restarted below 0.5 (RESULTS.md, pixel seeds 3-5). A CNN's readout of the
+# gripper is pulled towards the block it pushes sideways, and its box mask
+# then paints over part of the block: each object's readout is matched to
+# its appearance within 4 px and its sprite painted over (RESULTS.md, the
+# contact diagnostic).
 PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "discovery_primitive.restart_below": 0.8,
-                 "discovery_object.restart_below": 0.5}
+                 "discovery_object.restart_below": 0.5,
+                 "discovery_primitive.match_radius": 4, "discovery_object.match_radius": 4}
 
 _PRESETS = {"breakout": (BREAKOUT_LOOP, BREAKOUT_LOOP_QUICK), "pusher": (PUSHER_LOOP, PUSHER_LOOP_QUICK)}
 

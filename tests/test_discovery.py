@@ -173,9 +173,13 @@ def test_restart_below_restarts_a_found_object_and_keeps_the_best(paddle, breako
     low = dc.discover(d.frames, d.actions, dataclasses.replace(cfg, restart_below=float(once.f1) / 2),
                       jax.random.PRNGKey(7), done=d.done, verbose=False)
     np.testing.assert_array_equal(low.flat, once.flat)
-    for bad in (0.0, 1.5, True):
+    for bad in (0.0, 1.5, True, np.float32(1.5), "0.5"):
         with pytest.raises(ValueError, match="restart_below"):
             dc.DiscoveryConfig(restart_below=bad)
+    # numpy scalars are accepted and stored as the float they equal
+    as_np = dc.DiscoveryConfig(restart_below=np.float32(0.5), target_f1=np.float64(0.9))
+    assert as_np == dc.DiscoveryConfig(restart_below=0.5, target_f1=0.9)
+    assert type(as_np.restart_below) is float and type(as_np.target_f1) is float
 
 
 def test_masked_paddle_gives_no_second_object(paddle, breakout_data):
@@ -486,3 +490,114 @@ def test_discovery_config_validates_refine_and_min_foreground():
     for bad in ({"refine": -1}, {"refine": 1.5}, {"refine": True}, {"min_foreground": 1.5}, {"min_foreground": -0.1}):
         with pytest.raises(ValueError):
             dc.DiscoveryConfig(**bad)
+
+
+def _contact_frames(n=120, seed=0):
+    """Pusher frames with the gripper touching the block on one of its four
+    sides (and the true gripper and block centres), ground truth for the
+    check only: float32[n, 84, 84], f32[n, 2], f32[n, 2]."""
+    import envs.pusher as P
+    env, params = envs.make("Pusher-pixels")
+    rng = np.random.default_rng(seed)
+    moves = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
+    frames, g, b = [], [], []
+    for i in range(n):
+        blk = np.array([rng.integers(20, 70), rng.integers(20, 62)])
+        d = moves[i % 4]
+        grp = blk - 7 * d + int(rng.integers(-3, 4)) * (d[::-1] != 0)
+        s = P.EnvState(gripper=jnp.asarray(grp, jnp.int32), block=jnp.asarray(blk, jnp.int32),
+                       target=jnp.asarray([6, 42], jnp.int32), time=jnp.int32(0))
+        frames.append(np.asarray(env.render(s)))
+        g.append(grp)
+        b.append(blk)
+    return np.asarray(frames), np.asarray(g, np.float32), np.asarray(b, np.float32)
+
+
+def test_a_matched_gripper_is_tracked_where_it_touches_the_block():
+    # From 2,000 random pusher frames: the gripper found from the actions
+    # keeps its appearance (the U, 40 px), and its readout, matched to it
+    # within 4 px, stays on the gripper where it touches the block; the
+    # CNN's own readout is pulled off there. The readout is the U's centroid:
+    # 0.1 px below the box centre, half a pixel left (the box's centre lies
+    # between pixels).
+    from hypejax import perception as pe
+    env, params = envs.make("Pusher-pixels")
+    d = data.collect_random(env, params, jax.random.PRNGKey(0), 2000, hold_mean=3.0)
+    cfg = dataclasses.replace(dc.PADDLE_SEARCH, match_radius=4, restarts=1)
+    res, grip = dc.discover_masked(d.frames, d.actions, cfg, jax.random.PRNGKey(0), (), done=d.done,
+                                   mask_size=(11, 11))
+    assert bool(res.found) and grip.extractor.match_radius == 4
+    t = np.asarray(grip.params["template"])
+    assert t.shape == (15, 15) and int(np.asarray(ex.template_stencil(t)).sum()) == 40
+    frames, g, _ = _contact_frames()
+    err = lambda p: np.linalg.norm(pe.positions(p, frames) - (g + np.array([0.1, -0.5])), axis=1)
+    plain = pe.learned(dataclasses.replace(grip.extractor, match_radius=0), grip.params)
+    matched, cnn = err(grip), err(plain)
+    print(f"\ngripper at contact: matched {np.mean(matched <= 0.5):.2f}, CNN {np.mean(cnn <= 0.5):.2f} within 0.5 px")
+    assert np.mean(matched <= 0.5) >= 0.95 and np.mean(matched <= 0.5) > np.mean(cnn <= 0.5)
+
+
+def test_discover_masked_paints_the_sprites_of_matched_objects(monkeypatch):
+    # A masked object with a template is painted over as its sprite, placed
+    # by its anchor, in the search; the extractor found keeps the masks and
+    # its own template.
+    from types import SimpleNamespace
+    from hypejax import perception as pe
+    frames, g, b = _contact_frames(40, seed=1)
+    bg = np.zeros((84, 84), np.float32)
+    u_read = g + np.array([0.1, -0.5])
+    t = ex.object_template(frames, u_read + np.array([0.0, 0.3]), bg, (15, 15))
+    grip = pe.learned(pe.MaskedExtractor(mask_size=(11, 11), match_radius=4),
+                      {"net": ex.init_extractor(jax.random.PRNGKey(0)), "masks": {}, "background": bg, "template": t})
+    seen = {}
+
+    def fake(frames_, source, config, key, **kw):
+        seen.update(kw)
+        return SimpleNamespace(params=ex.init_extractor(jax.random.PRNGKey(1), config.extractor), trajectory=jnp.asarray(b),
+                               region=None)
+
+    monkeypatch.setattr(dc, "discover", fake)
+    cfg = dataclasses.replace(dc.BALL_SEARCH, match_radius=3)
+    _, p = dc.discover_masked(frames, jnp.asarray(u_read), cfg, jax.random.PRNGKey(0), (grip,), mask_size=(11, 11),
+                              masked_positions=[u_read])
+    np.testing.assert_array_equal(np.asarray(seen["mask_stencils"])[0], np.asarray(ex.template_stencil(t)))
+    np.testing.assert_allclose(np.asarray(seen["mask_positions"])[:, 0], u_read - np.asarray(ex.template_centre(t)),
+                               atol=1e-5)
+    assert p.extractor.match_radius == 3 and p.extractor.masks == (grip.extractor,) and "template" in p.params
+    # The box path is unchanged without templates.
+    plain = pe.learned(pe.MaskedExtractor(mask_size=(11, 11)), {k: v for k, v in grip.params.items() if k != "template"})
+    dc.discover_masked(frames, jnp.asarray(u_read), dc.BALL_SEARCH, jax.random.PRNGKey(0), (plain,),
+                       mask_size=(11, 11), masked_positions=[u_read])
+    assert seen["mask_stencils"] is None
+    np.testing.assert_allclose(np.asarray(seen["mask_positions"])[:, 0], u_read)
+    with pytest.raises(ValueError, match="match_radius"):
+        dc.DiscoveryConfig(match_radius=-1)
+
+
+def test_a_learned_template_is_aligned_past_a_jittering_readout(monkeypatch):
+    # A pooled CNN's readout lies on half pixels and rounds either way: here
+    # one pixel further down, and independently one further right, in 45% of
+    # the frames. The plain median of the patches keeps each edge but loses
+    # the corner both shifts move (present in 30% of the frames): a rim the
+    # sprite mask would leave. Aligned to the template it is the whole block.
+    from hypejax import perception as pe
+    rng = np.random.default_rng(0)
+    n = 500
+    frames = np.zeros((n, 84, 84), np.float32)
+    centre = np.stack([rng.integers(10, 74, n), rng.integers(10, 74, n)], axis=1)
+    for i, (r, c) in enumerate(centre):
+        frames[i, r - 3:r + 3, c - 3:c + 3] = 2 / 3
+    jitter = (rng.random((n, 2)) < 0.45).astype(np.int64)
+    read = (centre + jitter).astype(np.float32)
+    monkeypatch.setattr(dc.pe, "positions", lambda p, f: read[: len(f)])
+    fn = pe.MaskedExtractor(mask_size=(11, 11), match_radius=2)
+    params = {"background": np.zeros((84, 84), np.float32)}
+    plain = dc.learned_template(frames, fn, params, (11, 11), align=0)
+    aligned = dc.learned_template(frames, fn, params, (11, 11))
+    assert int(np.asarray(ex.template_stencil(plain)).sum()) == 35
+    st = np.asarray(ex.template_stencil(aligned))
+    rows, cols = np.nonzero(st)
+    assert st.sum() == 36 and rows.max() - rows.min() == 5 and cols.max() - cols.min() == 5  # one 6x6 square
+    # Without match_radius nothing is aligned.
+    same = dc.learned_template(frames, dataclasses.replace(fn, match_radius=0), params, (11, 11))
+    np.testing.assert_array_equal(same, plain)

@@ -389,3 +389,172 @@ def test_a_refined_masked_extractor_reads_the_blob_centre():
     p1 = pe.positions(refined, f[None])[0]
     assert np.abs(p1 - np.array([41.0, 23.5])).max() <= np.abs(p0 - np.array([41.0, 23.5])).max() + 1e-6
     assert abs(p1[0] - 41.0) < 1e-4
+
+
+# ------------------------------------------------------------------ appearance
+# The pusher's gripper: an 8x8 U (open at the top), intensity 85 on black.
+_U = np.ones((8, 8), bool)
+_U[0:6, 2:6] = False
+
+
+def _scene(rng, n, neighbour_every=5):
+    """Frames with the U at random places (its box's top-left ``tl``) and a
+    6x6 block of 170 touching its right side in every ``neighbour_every``-th
+    frame; returns (frames uint8[n, 84, 84], tl int[n, 2])."""
+    frames = np.zeros((n, 84, 84), np.uint8)
+    tl = np.stack([rng.integers(8, 60, n), rng.integers(8, 60, n)], axis=1)
+    for i, (r, c) in enumerate(tl):
+        if i % neighbour_every == 0:
+            frames[i, r + 1:r + 7, c + 8:c + 14] = 170
+        frames[i, r:r + 8, c:c + 8][_U] = 85
+    return frames, tl
+
+
+def _centroid(tl):
+    rr, cc = np.nonzero(_U)
+    return tl + np.array([rr.mean(), cc.mean()])
+
+
+def _u_template(rng, bg):
+    """The U's template from 200 frames, a block beside it in a fifth."""
+    frames, tl = _scene(rng, 200)
+    return ex.object_template(frames, _centroid(tl) + np.array([0.0, 0.3]), bg, (15, 15))
+
+
+def test_object_template_is_the_sprite_about_an_offset_readout():
+    # The readout sits 2 rows below the U's centroid in every frame (as a CNN's
+    # readout can; 0.3 px to the side, so every frame rounds it the same way);
+    # a block touches the U in a fifth of the frames. The median patch is the
+    # U alone, placed where it lies about the readout.
+    rng = np.random.default_rng(0)
+    frames, tl = _scene(rng, 400)
+    read = _centroid(tl) + np.array([2.0, 0.3])
+    t = ex.object_template(frames, read, np.zeros((84, 84), np.uint8), (15, 15))
+    assert t.shape == (15, 15) and t.dtype == np.float32
+    st = np.asarray(ex.template_stencil(t))
+    base = np.round(read).astype(int)
+    want = np.zeros((15, 15), bool)
+    r0, c0 = tl[0] - base[0] + 7
+    want[r0:r0 + 8, c0:c0 + 8] = _U
+    np.testing.assert_array_equal(st, want)
+    np.testing.assert_allclose(t[st], 85 / 255, atol=1e-6)
+    # The centroid of the sprite relative to the patch's centre pixel.
+    np.testing.assert_allclose(np.asarray(ex.template_centre(t)), _centroid(tl[0]) - base[0], atol=1e-5)
+    # NaN readouts and frames left out are not used; no usable frame is an error.
+    read_nan = read.copy()
+    read_nan[::2] = np.nan
+    t2 = ex.object_template(frames, read_nan, np.zeros((84, 84)), (15, 15))
+    np.testing.assert_array_equal(np.asarray(ex.template_stencil(t2)), want)
+    with pytest.raises(ValueError, match="finite position"):
+        ex.object_template(frames, read, np.zeros((84, 84)), (15, 15), valid=np.zeros(400, bool))
+    with pytest.raises(ValueError, match="odd"):
+        ex.object_template(frames, read, np.zeros((84, 84)), (14, 15))
+    with pytest.raises(ValueError, match="positions"):
+        ex.object_template(frames, read[:10], np.zeros((84, 84)), (15, 15))
+
+
+def test_match_template_finds_the_object_beside_a_neighbour():
+    # Readouts off by up to 3 px (and pulled towards the touching block) are
+    # moved onto the U's centroid exactly; NaN stays NaN; jit equals eager;
+    # float frames give the same.
+    rng = np.random.default_rng(1)
+    bg = np.zeros((84, 84), np.uint8)
+    t = _u_template(rng, bg)
+    frames, tl = _scene(rng, 300, neighbour_every=2)
+    truth = _centroid(tl)
+    noisy = truth + rng.integers(-3, 4, (300, 2))
+    noisy[::2, 1] += 0.4  # a neighbour's pull, sub-pixel
+    noisy[7] = np.nan
+    out = np.asarray(ex.match_template(frames, bg, noisy.astype(np.float32), t, 4))
+    ok = np.arange(300) != 7
+    np.testing.assert_allclose(out[ok], truth[ok], atol=1e-5)
+    assert np.isnan(out[7]).all()
+    jitted = jax.jit(ex.match_template, static_argnums=(4,))(frames, bg, noisy.astype(np.float32), t, 4)
+    np.testing.assert_allclose(np.asarray(jitted), out, atol=1e-6, equal_nan=True)
+    out_f = np.asarray(ex.match_template(frames / 255.0, bg / 255.0, noisy.astype(np.float32), t, 4))
+    np.testing.assert_allclose(out_f[ok], truth[ok], atol=1e-5)
+    # Beyond the radius the object is not reached.
+    far = (truth + np.array([0.0, 6.0])).astype(np.float32)
+    assert np.abs(np.asarray(ex.match_template(frames, bg, far, t, 2)) - truth).max() >= 3
+    with pytest.raises(ValueError, match="radius"):
+        ex.match_template(frames, bg, noisy.astype(np.float32), t, 0)
+    with pytest.raises(ValueError, match="odd"):
+        ex.match_template(frames, bg, noisy.astype(np.float32), t[:14], 2)
+
+
+def test_stencil_masks_paint_the_sprite_and_leave_its_neighbour():
+    # The box about the U paints over the block's first column; the U's
+    # stencil paints the U only. NaN positions paint nothing; a stencil equal
+    # to a box gives the box's pixels for a whole-pixel centre.
+    rng = np.random.default_rng(2)
+    bg = np.zeros((84, 84), np.uint8)
+    t = _u_template(rng, bg)
+    frames, tl = _scene(rng, 20, neighbour_every=1)
+    truth = _centroid(tl)
+    st, anchor = ex.stack_stencils([ex.template_stencil(t)]), ex.template_centre(t)
+    at = (truth - np.asarray(anchor))[:, None].astype(np.float32)
+    painted = np.asarray(ex.mask_objects(frames, at, (11, 11), bg, st))
+    block_only = np.zeros_like(frames)
+    for i, (r, c) in enumerate(tl):
+        block_only[i, r + 1:r + 7, c + 8:c + 14] = 170
+    np.testing.assert_array_equal(painted, block_only)
+    boxed = np.asarray(ex.mask_objects(frames, truth[:, None].astype(np.float32), (11, 11), bg))
+    assert (boxed < block_only).any()  # the box eats into the block
+    nan = np.full_like(at, np.nan)
+    np.testing.assert_array_equal(np.asarray(ex.mask_objects(frames, nan, (11, 11), bg, st)), frames)
+    whole = np.round(truth)[:, None].astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(ex.mask_objects(frames, whole, (11, 11), bg, np.ones((1, 11, 11), bool))),
+                                  np.asarray(ex.mask_objects(frames, whole, (11, 11), bg)))
+    # The chunked, pooled path and the unsteady pixels take stencils too.
+    cfg = ex.ExtractorConfig(pool=2)
+    np.testing.assert_allclose(np.asarray(ex.preprocess_masked(frames, at, (11, 11), bg, cfg, chunk=7, stencils=st)),
+                               np.asarray(ex.preprocess(jnp.asarray(block_only), cfg)), atol=1e-6)
+    assert not ex.unsteady_pixels(frames, at, (11, 11), bg, 0.5, stencils=st).any()
+    with pytest.raises(ValueError, match="stencils"):
+        ex.mask_objects(frames, at, (11, 11), bg, np.ones((2, 11, 11), bool))
+    with pytest.raises(ValueError, match="stencils"):
+        ex.mask_objects(frames, at, (11, 11), bg, np.ones((1, 10, 11), bool))
+
+
+def test_stack_stencils_pads_about_the_centre():
+    a, b = np.ones((3, 3), bool), np.zeros((5, 7), bool)
+    b[2, 3] = True
+    s = np.asarray(ex.stack_stencils([a, b]))
+    assert s.shape == (2, 5, 7)
+    np.testing.assert_array_equal(s[0, 1:4, 2:5], a)
+    assert s[0].sum() == 9 and s[1].sum() == 1 and s[1, 2, 3]
+    with pytest.raises(ValueError, match="odd"):
+        ex.stack_stencils([np.ones((4, 3), bool)])
+    with pytest.raises(ValueError, match="at least one"):
+        ex.stack_stencils([])
+
+
+def test_a_matched_masked_extractor_masks_the_sprite_of_a_matched_object():
+    # Two MaskedExtractors as discovery builds them: the first (the U) with a
+    # template and match_radius, the second masks the first. The second sees
+    # the block whole; the first reads the U's centroid although its CNN (a
+    # detector of all bright pixels) is pulled towards the block.
+    from hypejax import perception as pe
+
+    config = ex.ExtractorConfig(symmetric=True, readout="centroid")
+    rng = np.random.default_rng(3)
+    bg = jnp.zeros((84, 84), jnp.uint8)
+    t = _u_template(rng, bg)
+    frames, tl = _scene(rng, 200, neighbour_every=1)
+    truth = _centroid(tl)
+    net = _detector(config)
+    # The bright block pulls the detector's centroid ~4.5 px off the U.
+    u = pe.learned(pe.MaskedExtractor(config=config, mask_size=(11, 11), match_radius=6),
+                   {"net": net, "masks": {}, "background": bg, "template": t})
+    u_plain = pe.learned(pe.MaskedExtractor(config=config, mask_size=(11, 11)), {"net": net, "masks": {}, "background": bg})
+    got = pe.positions(u, frames)
+    assert np.abs(pe.positions(u_plain, frames) - truth).max() > 1.0  # the CNN alone is pulled off
+    np.testing.assert_allclose(got, truth, atol=1e-4)
+    block = pe.learned(pe.MaskedExtractor(config=config, masks=(u.extractor,), mask_size=(11, 11)),
+                       {"net": net, "masks": {"0": u.params}, "background": bg})
+    seen = np.asarray(block.extractor.view(block.params, jnp.asarray(frames), jnp.asarray(got)[:, None]))
+    want = np.zeros_like(frames)
+    for i, (r, c) in enumerate(tl):
+        want[i, r + 1:r + 7, c + 8:c + 14] = 170
+    np.testing.assert_array_equal(seen, want)
+    np.testing.assert_allclose(pe.positions(block, frames), tl + np.array([3.5, 10.5]), atol=0.6)
