@@ -415,10 +415,16 @@ def _centroid(tl):
     return tl + np.array([rr.mean(), cc.mean()])
 
 
-def _u_template(rng, bg):
-    """The U's template from 200 frames, a block beside it in a fifth."""
-    frames, tl = _scene(rng, 200)
-    return ex.object_template(frames, _centroid(tl) + np.array([0.0, 0.3]), bg, (15, 15))
+def _u_setup(seed, n, neighbour_every):
+    """(rng, background, the U's template from 200 frames with a block beside
+    it in a fifth, then ``n`` frames of :func:`_scene`, their top-lefts and
+    the U's true centroids)."""
+    rng = np.random.default_rng(seed)
+    bg = np.zeros((84, 84), np.uint8)
+    f0, tl0 = _scene(rng, 200)
+    t = ex.object_template(f0, _centroid(tl0) + np.array([0.0, 0.3]), bg, (15, 15))
+    frames, tl = _scene(rng, n, neighbour_every=neighbour_every)
+    return rng, bg, t, frames, tl, _centroid(tl)
 
 
 def test_object_template_is_the_sprite_about_an_offset_readout():
@@ -457,11 +463,7 @@ def test_match_template_finds_the_object_beside_a_neighbour():
     # Readouts off by up to 3 px (and pulled towards the touching block) are
     # moved onto the U's centroid exactly; NaN stays NaN; jit equals eager;
     # float frames give the same.
-    rng = np.random.default_rng(1)
-    bg = np.zeros((84, 84), np.uint8)
-    t = _u_template(rng, bg)
-    frames, tl = _scene(rng, 300, neighbour_every=2)
-    truth = _centroid(tl)
+    rng, bg, t, frames, tl, truth = _u_setup(1, 300, neighbour_every=2)
     noisy = truth + rng.integers(-3, 4, (300, 2))
     noisy[::2, 1] += 0.4  # a neighbour's pull, sub-pixel
     noisy[7] = np.nan
@@ -486,11 +488,7 @@ def test_stencil_masks_paint_the_sprite_and_leave_its_neighbour():
     # The box about the U paints over the block's first column; the U's
     # stencil paints the U only. NaN positions paint nothing; a stencil equal
     # to a box gives the box's pixels for a whole-pixel centre.
-    rng = np.random.default_rng(2)
-    bg = np.zeros((84, 84), np.uint8)
-    t = _u_template(rng, bg)
-    frames, tl = _scene(rng, 20, neighbour_every=1)
-    truth = _centroid(tl)
+    _, bg, t, frames, tl, truth = _u_setup(2, 20, neighbour_every=1)
     st, anchor = ex.stack_stencils([ex.template_stencil(t)]), ex.template_centre(t)
     at = (truth - np.asarray(anchor))[:, None].astype(np.float32)
     painted = np.asarray(ex.mask_objects(frames, at, (11, 11), bg, st))
@@ -537,11 +535,8 @@ def test_a_matched_masked_extractor_masks_the_sprite_of_a_matched_object():
     from hypejax import perception as pe
 
     config = ex.ExtractorConfig(symmetric=True, readout="centroid")
-    rng = np.random.default_rng(3)
-    bg = jnp.zeros((84, 84), jnp.uint8)
-    t = _u_template(rng, bg)
-    frames, tl = _scene(rng, 200, neighbour_every=1)
-    truth = _centroid(tl)
+    _, bg, t, frames, tl, truth = _u_setup(3, 200, neighbour_every=1)
+    bg = jnp.asarray(bg)
     net = _detector(config)
     # The bright block pulls the detector's centroid ~4.5 px off the U.
     u = pe.learned(pe.MaskedExtractor(config=config, mask_size=(11, 11), match_radius=6),
