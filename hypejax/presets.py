@@ -318,9 +318,10 @@ PUSHER_LOOP_QUICK = {
     "frame_budget": 800_000,
     "max_iterations": 3,
 }
-# From pixels every recorded frame is searched by CMA-ES (minutes per 10k
-# frames on 2 cores): the quick pixel run keeps small records and budgets,
-# which exercise each stage without passing the block or reward level.
+# From pixels a full seed takes ~30 min on 2 cores (most of it PPO on the
+# CNNs' readouts and the searches on D): the quick pixel run keeps small
+# records and budgets, which exercise each stage without passing the block
+# or reward level.
 PUSHER_PIXELS_QUICK = {
     "record_frames": 2000,
     "proposal.1.min_count": 10,
