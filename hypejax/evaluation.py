@@ -224,7 +224,10 @@ class EvaluationConfig:
       duration, interrupt: static execution settings of the returned
         :class:`~hypejax.hierarchy.OptionSet` when it is used as a lower level
         or as the top. The option MDP is learned holding each choice
-        ``duration`` steps too (``OptionEnvConfig.hold``, which stays 1 here).
+        ``duration`` steps too, and with ``interrupt`` ending a hold when the
+        held lower option reaches its termination set (``OptionEnvConfig.hold``
+        and ``interrupt``, which stay at their defaults here): a semi-MDP step
+        of up to ``duration`` base steps. Frames count the base steps run.
       name: label of the option set (error messages, reports).
     """
 
@@ -267,6 +270,9 @@ class EvaluationConfig:
             raise ValueError("EvaluationConfig: set duration, not option_env.hold: the options are learned "
                              f"holding their choices as long as they run (got option_env.hold="
                              f"{self.option_env.hold})")
+        if self.option_env.interrupt:
+            raise ValueError("EvaluationConfig: set interrupt, not option_env.interrupt: the options are learned "
+                             "as they run")
         if not (isinstance(self.retry_failed, (int, np.integer)) and not isinstance(self.retry_failed, bool)
                 and self.retry_failed >= 0):
             raise ValueError(f"EvaluationConfig.retry_failed must be an int >= 0, got {self.retry_failed!r}")
@@ -735,12 +741,14 @@ def learn_option_set(
     oparams = OptionEnvParams(
         base=env_params, hierarchy=hierarchy, source=source, target=target, hypotheses=hypotheses
     )
-    # Learned as they will run: holding each choice config.duration steps.
-    oenv = OptionEnv(env, oparams, dataclasses.replace(config.option_env, hold=config.duration))
+    # Learned as they will run: holding each choice config.duration steps,
+    # and (interrupt) ending a hold when the held option ends.
+    oenv = OptionEnv(env, oparams, dataclasses.replace(config.option_env, hold=config.duration,
+                                                       interrupt=config.interrupt and hierarchy.depth > 0))
     k_train, k_eval, k_rand = jax.random.split(key, 3)
-    # A hold cut short by an episode's end is charged whole (an upper bound).
+    # PPO and the measurements count the base steps their holds ran; the ES
+    # learners' holds are charged whole (an upper bound).
     hold = config.duration
-    eval_once = config.eval_envs * config.eval_steps * hold
     ladder: list[dict] = []
     if config.learner == "ppo":
         progs = _programs(env, dataclasses.replace(config, name=""), _OEnvKey(oenv))
@@ -751,11 +759,12 @@ def learn_option_set(
             init_params = net.init(k_init, jnp.zeros((oenv.obs_size,), jnp.float32))
         out = progs["train"](k_train, oparams, init_params)
         check_finite(out, f"option set {config.name!r} (PPO)")
-        params, metrics, train_frames = out.params, out.metrics, int(out.total_env_steps) * hold
+        params, metrics = out.params, out.metrics
+        train_frames = int(np.asarray(metrics["base_steps"], np.int64).sum())
         r_learned, h_learned, x_learned, n_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
-        r_random, h_random, _, _ = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
+        r_random, h_random, _, n_random = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
         causal = causal_test(r_learned, r_random, _threshold(config))
-        eval_frames = 2 * eval_once
+        eval_frames = _steps(n_learned) + _steps(n_random)
     else:
         rungs = config.es_ladder or (PolicyClass(config.es_inputs, config.es.hidden, config.es.max_frames),)
         train_frames, eval_frames, best = 0, 0, None
@@ -777,9 +786,9 @@ def learn_option_set(
             r_l, h_l, x_l, n_l = progs["measure"](k_eval, oparams, p_i, jnp.bool_(False))
             if r_random is None:
                 # The random policy ignores the head: measured once for all rungs.
-                r_random, h_random, _, _ = progs["measure"](k_rand, oparams, p_i, jnp.bool_(True))
-                eval_frames += eval_once
-            eval_frames += eval_once
+                r_random, h_random, _, n_random = progs["measure"](k_rand, oparams, p_i, jnp.bool_(True))
+                eval_frames += _steps(n_random)
+            eval_frames += _steps(n_l)
             f_i = int(f_i) * hold
             train_frames += f_i
             c_i = causal_test(r_l, r_random, _threshold(config))
@@ -851,6 +860,11 @@ def _brax_head(agent: str, policy_params: Any, hidden: int, num_actions: int) ->
     if len(layers) != len(names):
         raise ValueError(f"brax policy has layers {sorted(layers)}; an ESOptionMLP(hidden={hidden}) needs {len(names)}")
     return {"params": {name: jax.tree.map(f32, layers[f"hidden_{i}"]) for i, name in enumerate(names)}}
+
+
+def _steps(n: Any) -> int:
+    """Base-env steps of a measurement (its per-option step counts summed)."""
+    return int(np.asarray(n, np.float64).sum().round())
 
 
 def _train_brax_heads(oenv: OptionEnv, key: jax.Array, oparams: OptionEnvParams, K: int,

@@ -566,8 +566,9 @@ def match_template(
     """
     frames = check_frames(frames)
     t = jnp.asarray(template, jnp.float32)
-    if t.ndim != 2 or t.shape[0] % 2 == 0 or t.shape[1] % 2 == 0:
-        raise ValueError(f"template must be f32[h, w] with h and w odd, got shape {t.shape}")
+    if t.ndim != 2:
+        raise ValueError(f"template must be f32[h, w], got shape {t.shape}")
+    _odd_size(t.shape, "the template's shape")
     R = int(radius)
     if R < 1:
         raise ValueError(f"radius must be an int >= 1 (px), got {radius!r}")

@@ -64,6 +64,13 @@ class OptionEnvConfig:
         are learned holding them as long: ``EvaluationConfig.duration``
         sets both. ``switch_every`` counts steps of this MDP. 1 (the
         original): re-choose every step.
+      interrupt: with ``hold > 1``, a held option of the level below ends
+        its hold after the base step in which its own termination set
+        (Eq. 5, the hypotheses of the hierarchy's top level) was reached: a
+        step of this MDP then runs one option to its end or ``hold`` steps,
+        whichever comes first (a semi-MDP step, as ``OptionSet.interrupt``
+        runs it). Needs a hierarchy of depth >= 1 (primitive actions have no
+        termination set).
     """
 
     switch_every: int = 50
@@ -79,6 +86,7 @@ class OptionEnvConfig:
     reward_source: str = "target"
     end_on_life_loss: bool = False
     hold: int = 1
+    interrupt: bool = False
 
     def __post_init__(self):
         if isinstance(self.hold, bool) or not isinstance(self.hold, int) or self.hold < 1:
@@ -138,8 +146,10 @@ class OptionEnv(Environment):
       of k does not end an episode); ``info`` holds ``extrinsic_reward``,
       ``option`` (the k that was rewarded), ``hits`` (bool[K], B_k for all k),
       ``env_steps`` (base steps taken: ``hold``, or fewer when the episode
-      ended), ``hit_count`` (float[K], base steps with B_k = 1),
-      ``primitive_action`` and ``base_info``.
+      ended or, with ``interrupt``, the held option did), ``hit_count``
+      (float[K], base steps with B_k = 1), ``option_ended`` (bool: the held
+      option of the level below reached its termination set; False without
+      ``interrupt``), ``primitive_action`` and ``base_info``.
 
     Every step of this MDP is ``config.hold`` base-env steps (1, as the
     original: the level being learned re-chooses every step); levels below
@@ -171,6 +181,9 @@ class OptionEnv(Environment):
             raise ValueError(f"no hypotheses to learn: {params.hypotheses.reason}")
         if params.target.abstract:
             raise ValueError("the target object must be located, not 'action'")
+        if config.interrupt and not params.hierarchy.depth:
+            raise ValueError("interrupt needs options below (a hierarchy of depth >= 1): primitive actions "
+                             "have no termination set")
         self.base_env = base_env
         self.config = config
         self._default = params
@@ -250,6 +263,9 @@ class OptionEnv(Environment):
         cfg = self.config
         src_t = locate(params.source, state.base_obs, state.last_action)
         tar_t = locate(params.target, state.base_obs, state.last_action)
+        if cfg.interrupt:
+            below = params.hierarchy.levels[-1]
+            below_t = locate(below.target, state.base_obs, state.last_action)
         if params.hierarchy.depth:
             prim, hstate = act(
                 key_act, params.hierarchy, state.hstate, state.base_obs, action, cfg.greedy_below
@@ -263,6 +279,9 @@ class OptionEnv(Environment):
         )
         base_obs = self.base_env.observe(base_state, params.base)
         tar_tp1 = locate(params.target, base_obs, prim)
+        # The held option of the level below reached its termination set.
+        ended = (rewards.terminated(below_t, locate(below.target, base_obs, prim), below.hypotheses, action)
+                 if cfg.interrupt else jnp.bool_(False))
         if cfg.end_on_life_loss:
             if "life_lost" not in base_info:
                 raise ValueError(f"end_on_life_loss: {self.base_env.name} reports no info['life_lost']")
@@ -314,6 +333,7 @@ class OptionEnv(Environment):
             "hit_count": hits.astype(jnp.float32),
             "env_steps": jnp.int32(1),
             "primitive_action": jnp.asarray(prim, jnp.int32),
+            "option_ended": ended,
             "base_info": base_info,
         }
         return new_state, jnp.asarray(reward, jnp.float32), term, trunc, info
@@ -329,11 +349,12 @@ class OptionEnv(Environment):
 
             def more(c, k):
                 st, r, term, trunc, info = c
-                done = term | trunc
+                done = term | trunc | info["option_ended"]
                 s2, r2, t2, tr2, i2 = self._step_once(k[0], k[1], st, action, params)
                 keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
                 info = {**keep(i2, info), **{n: info[n] + jnp.where(done, 0, i2[n]) for n in add},
-                        "hits": info["hits"] | (~done & i2["hits"])}
+                        "hits": info["hits"] | (~done & i2["hits"]),
+                        "option_ended": info["option_ended"] | (~done & i2["option_ended"])}
                 return (keep(s2, st), r + jnp.where(done, 0.0, r2), term | (~done & t2),
                         trunc | (~done & tr2), info), None
 

@@ -185,8 +185,12 @@ class TrainOutput:
             those episodes), ``mean_length``, ``total_loss``, ``policy_loss``,
             ``value_loss``, ``entropy``, ``approx_kl``, ``clip_frac``,
             ``grad_norm`` (means over epochs and minibatches), ``lr``,
-            ``env_steps`` (steps of this learner so far), ``finite`` (bool:
-            every loss and gradient of the update was finite).
+            ``env_steps`` (steps of this learner so far), ``base_steps``
+            (int32: base-env steps of this update's rollout: an env that
+            reports ``info["env_steps"]`` per step, a semi-MDP such as
+            :class:`~hypejax.option_env.OptionEnv` holding options, counts
+            those; else one per step), ``finite`` (bool: every loss and
+            gradient of the update was finite).
         total_env_steps: int32 scalar, environment steps taken.
         finite: bool scalar, every update was finite.
         first_nonfinite_update: int32 scalar, index of the first non-finite
@@ -324,7 +328,10 @@ class RolloutOutput:
     action), ``action`` int32, ``log_prob``, ``value`` V(obs), ``reward``,
     ``terminated``/``truncated`` bool, ``final_value`` V(final_observation)
     (0 when ``bootstrap_truncation`` is off), ``advantages``, ``targets``.
-    ``last_value`` is float32[num_envs]; ``runner`` the state to continue from.
+    ``last_value`` is float32[num_envs]; ``runner`` the state to continue from;
+    ``episode_stats`` (sums of finished episodes' returns and lengths, their
+    count); ``base_steps`` int32[] base-env steps of the rollout (see
+    ``TrainOutput.metrics``).
     """
 
     obs: jax.Array
@@ -340,6 +347,7 @@ class RolloutOutput:
     last_value: jax.Array
     runner: Any
     episode_stats: Any
+    base_steps: Any = 0
 
 
 def _check_inputs(config: Any, env: Any, network: Any) -> None:
@@ -417,7 +425,11 @@ def make_rollout(
             )
         else:
             final_value = jnp.zeros_like(value)
-        out = (obs, action, logp, value, reward, term, trunc, final_value, stats)
+        # A semi-MDP env reports the base steps its step ran (OptionEnv's
+        # held options); every other env step is one.
+        base = (info["env_steps"].astype(jnp.int32).sum() if isinstance(info, dict) and "env_steps" in info
+                else jnp.int32(cfg.num_envs))
+        out = (obs, action, logp, value, reward, term, trunc, final_value, stats, base)
         return (params, (env_state2, obs2, ep_ret, ep_len)), out
 
     def rollout(key, params, runner, hparams=None) -> RolloutOutput:
@@ -425,7 +437,7 @@ def make_rollout(
         (_, runner), out = jax.lax.scan(
             step_fn, (params, runner), jax.random.split(key, cfg.num_steps)
         )
-        obs, action, logp, value, reward, term, trunc, final_value, stats = out
+        obs, action, logp, value, reward, term, trunc, final_value, stats, base = out
         last_value = values(params, runner[1])
         adv, targets = compute_gae(
             reward, value, term, trunc, final_value, last_value, hp.gamma, hp.gae_lambda
@@ -435,6 +447,7 @@ def make_rollout(
             terminated=term, truncated=trunc, final_value=final_value,
             advantages=adv, targets=targets, last_value=last_value, runner=runner,
             episode_stats=tuple(s.sum() for s in stats),
+            base_steps=base.sum(),
         )
 
     return init_runner, rollout
@@ -570,6 +583,7 @@ def make_train(
                 "grad_norm": gn.mean(),
                 "lr": jnp.asarray(lr_now, jnp.float32),
                 "env_steps": ((i + 1) * cfg.batch_size).astype(jnp.int32),
+                "base_steps": ro.base_steps,
                 "finite": fin.all(),
             }
             progress.tick("ppo update", i, cfg.num_updates, mean_return=metrics["mean_return"],

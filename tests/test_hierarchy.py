@@ -474,3 +474,83 @@ def test_extrinsic_reward_source_rewards_the_proposed_reward_change():
     assert float(r) == 0.0
     with pytest.raises(ValueError, match="reward_source"):
         OptionEnvConfig(reward_source="value")
+
+
+@needs_pusher
+def test_a_held_option_ends_its_hold_where_it_ends_as_it_runs():
+    """OptionEnv with hold and interrupt: one step runs the held block option
+    until its push (its termination set) and no further; the same top level
+    run by ``act`` (duration, interrupt) re-chooses on the very next step."""
+    env, params = envs.make("Pusher")
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    # Option 0 walks the gripper right to the block on its right and pushes it.
+    l2 = option_set(GRIPPER, BLOCK, make_hypotheses([[0, 3], [3, 0]], 0.9), TowardPolicy(), {}, 5)
+    h = hierarchy(5, (l1, l2))
+    tar = state_slice(4)
+    hyps = make_hypotheses([[0, 3]], 0.9)
+    op = OptionEnvParams(base=params, hierarchy=h, source=BLOCK, target=tar, hypotheses=hyps)
+    _, s0 = OptionEnv(env, op).reset(jax.random.key(0), op)
+    base = s0.base_state.replace(gripper=jnp.asarray([40, 20], jnp.int32), block=jnp.asarray([40, 50], jnp.int32),
+                                 target=jnp.asarray([5, 40], jnp.int32))
+    obs = env.observe(base, params)
+    s0 = s0.replace(base_state=base, base_obs=obs, hstate=init_hstate(h, obs), prev_src=obs[2:4], prev_tar=obs[4:6])
+
+    def step(interrupt):
+        oenv = OptionEnv(env, op, OptionEnvConfig(switch_every=1000, use_changepoint=False, hold=30,
+                                                  interrupt=interrupt))
+        return jax.jit(oenv.step_env)(jax.random.key(1), s0, jnp.int32(0), op)
+
+    s_int, *_, info = step(True)
+    n = int(info["env_steps"])
+    assert 1 < n < 30 and bool(info["option_ended"])
+    assert int(s_int.base_state.block[1]) > 50  # the hold ended on a push
+    s_all, *_, info_all = step(False)
+    assert int(info_all["env_steps"]) == 30 and not bool(info_all["option_ended"])
+
+    # As it runs: a top level over the block options holding 30 steps, interrupted.
+    top = option_set(BLOCK, tar, hyps, TablePolicy(1, (0,)), {}, num_actions=2, duration=30, interrupt=True)
+    h3 = h.add(top)
+    hs, st, counters = init_hstate(h3, obs), base, []
+    for t in range(n + 1):
+        o = env.observe(st, params)
+        a, hs = act(jax.random.key(t), h3, hs, o, jnp.int32(0), greedy=True)
+        counters.append(int(hs.counter[-1]))
+        st, *_ = env.step_env(jax.random.key(t), st, a, params)
+        if t == n - 1:
+            np.testing.assert_array_equal(np.asarray(st.block), np.asarray(s_int.base_state.block))
+            np.testing.assert_array_equal(np.asarray(st.gripper), np.asarray(s_int.base_state.gripper))
+    assert counters == list(range(1, n + 1)) + [1]
+
+
+def test_interrupt_needs_options_below():
+    op = OptionEnvParams(base=None, hierarchy=hierarchy(5), source=primitive_actions(), target=GRIPPER,
+                         hypotheses=GRIPPER_HYPS)
+    with pytest.raises(ValueError, match="interrupt needs options below"):
+        OptionEnv(envs.make("Pusher")[0], op, OptionEnvConfig(hold=4, interrupt=True))
+
+
+@needs_pusher
+def test_options_learned_with_interrupt_are_charged_the_base_steps_they_ran():
+    """duration 4 with interrupt: the gripper options below end after the
+    step that moves the gripper (almost always the first), so the learner and
+    the causal test run far fewer base steps than four per choice, and are
+    charged what they ran; without interrupt every choice is four steps."""
+    from hypejax import evaluation as ev
+    from hypejax.ppo import PPOConfig
+
+    env, params = envs.make("Pusher")
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    h = hierarchy(5, (l1,))
+    cfg = ev.EvaluationConfig(
+        ppo=PPOConfig(num_envs=2, num_steps=16, total_timesteps=64, update_epochs=1, num_minibatches=2),
+        option_env=OptionEnvConfig(switch_every=5, use_changepoint=False),
+        eval_envs=2, eval_steps=16, network="mlp", mlp_hidden=(8,), duration=4)
+    steps, evals = 64, 2 * 2 * 16
+    res = {i: ev.learn_option_set(jax.random.key(0), env, params, h, GRIPPER, BLOCK, BLOCK_HYPS,
+                                  dataclasses.replace(cfg, interrupt=i)) for i in (False, True)}
+    assert res[False].train_frames == 4 * steps and res[False].eval_frames == 4 * evals
+    assert steps <= res[True].train_frames < 2 * steps and evals <= res[True].eval_frames < 2 * evals
+    assert res[True].train_frames == int(np.asarray(res[True].metrics["base_steps"]).sum())
+    assert res[True].trained.interrupt and res[True].trained.duration == 4
+    with pytest.raises(ValueError, match="set interrupt"):
+        dataclasses.replace(cfg, option_env=OptionEnvConfig(interrupt=True))
