@@ -250,9 +250,8 @@ def test_full_pusher_loop_from_pixels_reaches_the_reward_level(tmp_path):
     mask too small, are not taken for a new object; the target, which never
     moves, is found by the reward-partner search; and the reward option over
     the block options succeeds far more often than random block options
-    (13%). The measured run (RESULTS.md) took 85 minutes on 2 cores, 28 of
-    them in two searches the loop now skips (sources whose options cannot
-    join the chain)."""
+    (13%). Seed 0's run with matched readouts (RESULTS.md) took 20 minutes
+    on 2 cores and tested 1.00."""
     res = pusher.main(["--perception", "pixels", "--out", str(tmp_path / "px"), "--seed", "0", "--quiet",
                        "--test-games", "64"])
     assert [(l["source"], l["kind"]) for l in res["levels"]] == [
