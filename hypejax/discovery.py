@@ -45,7 +45,9 @@ Search (why it is fast enough on two CPU cores):
   candidates, frames in chunks), NaN fitness is replaced by a large finite
   value, and the search stops early when the best loss has not improved for
   ``patience`` generations or the best F1 reached ``target_f1``; restarts from
-  a fresh random mean are optional.
+  a fresh random mean are optional. A run whose candidates all tie from its
+  first generations on (a plateau: every readout rests, so each scores F1 0
+  and the full stationary penalty) is dropped early for a fresh mean.
 * The final extractor is chosen among the best-ever candidate and the final
   CMA-ES mean by the loss on *all* frames; the reported F1 is on all frames.
 
@@ -176,6 +178,14 @@ class DiscoveryConfig:
             restart_below); 0 = none.
         patience: stop a run after this many generations without improving
             the best loss by ``min_improvement``.
+        flat_patience, flat_restarts: a run whose population has tied (every
+            loss within ``min_improvement`` of the others) in each of its
+            first ``flat_patience`` generations ends there and a fresh random
+            mean is drawn; up to ``flat_restarts`` such runs do not count
+            towards ``restarts`` (0 = off). Tied losses give CMA-ES no
+            ranking, so its mean only drifts: a mean whose candidates all
+            read out on resting things (or none of which moves with the
+            source) stays on that plateau for all of ``patience``.
         target_f1: stop a run as soon as a candidate's window F1 reaches it
             (None = never).
         restart_below: restart while the best F1 on all frames is below it,
@@ -217,6 +227,8 @@ class DiscoveryConfig:
     std_init: float = 0.5
     restarts: int = 2
     patience: int = 15
+    flat_patience: int = 3
+    flat_restarts: int = 8
     min_improvement: float = 1e-3
     target_f1: float | None = None
     restart_below: float | None = None
@@ -244,8 +256,10 @@ class DiscoveryConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0 (px), got {v!r}")
-        if not isinstance(self.restarts, (int, np.integer)) or self.restarts < 0:
-            raise ValueError(f"DiscoveryConfig.restarts must be an int >= 0, got {self.restarts!r}")
+        for name in ("restarts", "flat_patience", "flat_restarts"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0, got {v!r}")
         if not isinstance(self.f1_tolerance, int) or self.f1_tolerance < 0:
             raise ValueError(f"DiscoveryConfig.f1_tolerance must be an int >= 0, got {self.f1_tolerance!r}")
         if not (isinstance(self.change_weight, (int, float)) and np.isfinite(self.change_weight)
@@ -548,7 +562,7 @@ def program_key(config: DiscoveryConfig) -> DiscoveryConfig:
     """The config with the fields that only steer the Python search loop reset,
     so that configs differing only in them share one compiled program."""
     return dataclasses.replace(
-        config, generations=1, restarts=0, patience=1, min_improvement=0.0,
+        config, generations=1, restarts=0, patience=1, flat_patience=0, flat_restarts=0, min_improvement=0.0,
         target_f1=None, restart_below=None, eps_f1=0.0, activity_radius=None,
     )
 
@@ -808,12 +822,13 @@ def discover(
 
     hist_best, hist_f1, hist_mean = [], [], []
     best = None
-    total_gen = 0
-    for run in range(config.restarts + 1):
+    total_gen, run, counted, flat_left = 0, -1, 0, config.flat_restarts
+    while counted <= config.restarts:
+        run += 1
         key, k_mean, k_es = jax.random.split(key, 3)
         mean = flat0 if run == 0 else ex.flatten_params(ex.init_extractor(k_mean, ecfg))
         state = strong(es.init(k_es, mean, es_params))
-        best_run, since = np.inf, 0
+        best_run, since, tied = np.inf, 0, 0
         for g in range(config.generations):
             t0 = time.perf_counter()
             key, k_gen = jax.random.split(key)
@@ -836,6 +851,9 @@ def discover(
             # Progress is judged on the mean of the better half: the single best
             # of a generation is a noisy draw (windows are resampled), and one
             # lucky draw would otherwise stop the run early.
+            tied = tied + 1 if tied == g and np.ptp(fit_np) <= config.min_improvement else tied
+            if flat_left and config.flat_patience and tied == config.flat_patience:
+                break
             elite = float(np.sort(fit_np)[: max(1, P // 2)].mean())
             if elite < best_run - config.min_improvement:
                 best_run, since = elite, 0
@@ -845,6 +863,13 @@ def discover(
                 break
             if since >= config.patience:
                 break
+        if flat_left and config.flat_patience and tied == config.flat_patience:
+            # A flat start: nothing to choose from, and a fresh mean is cheaper.
+            flat_left -= 1
+            if verbose:
+                print(f"[discover] run {run}: the population tied for {tied} generations; a fresh mean", flush=True)
+            continue
+        counted += 1
         cand = on_all_frames([state.best_solution, state.mean])
         if best is None or cand[0] < best[0]:
             best = cand

@@ -182,6 +182,45 @@ def test_restart_below_restarts_a_found_object_and_keeps_the_best(paddle, breako
     assert type(as_np.restart_below) is float and type(as_np.target_f1) is float
 
 
+def test_a_population_tied_from_its_start_is_dropped_for_a_fresh_mean():
+    # A scene in which nothing moves: every candidate reads out a resting
+    # position, F1 0 and the full stationary penalty, so all losses tie and
+    # CMA-ES has no ranking. Each such run ends after flat_patience
+    # generations, up to flat_restarts times, before the counted runs
+    # (patience + 1 generations each: the first sets the best, then nothing
+    # improves).
+    frames = np.zeros((240, 84, 84), np.uint8)
+    frames[:, 40:46, 20:26] = 170
+    frames[:, 10:20, 60:70] = 255
+    actions = np.asarray(jax.random.randint(jax.random.PRNGKey(0), (240,), 0, 4), np.int32)
+    cfg = dc.DiscoveryConfig(population=8, generations=10, window=16, num_windows=2, patience=4, restarts=1,
+                             flat_patience=2, flat_restarts=3)
+    res = dc.discover(frames, actions, cfg, jax.random.PRNGKey(3), verbose=False)
+    np.testing.assert_array_equal(np.asarray(res.best_loss), np.asarray(res.mean_loss))  # tied throughout
+    assert len(res.best_loss) == 3 * 2 + 2 * (4 + 1)
+    assert not bool(res.found)
+    off = dc.discover(frames, actions, dataclasses.replace(cfg, flat_restarts=0), jax.random.PRNGKey(3), verbose=False)
+    assert len(off.best_loss) == 2 * (4 + 1)
+    for name in ("flat_patience", "flat_restarts"):
+        for bad in (-1, 1.5, True):
+            with pytest.raises(ValueError, match=name):
+                dc.DiscoveryConfig(**{name: bad})
+
+
+def test_a_run_with_a_ranking_from_its_start_is_not_touched_by_the_flat_rule(breakout_data):
+    # The paddle's first generation already ranks its candidates: the rule
+    # leaves the search bit-identical (same compiled program as the
+    # deterministic test).
+    d = breakout_data
+    cfg = dataclasses.replace(dc.PADDLE_SEARCH, generations=4, restarts=0)
+    on = dc.discover(d.frames, d.actions, cfg, jax.random.PRNGKey(7), done=d.done, verbose=False)
+    off = dc.discover(d.frames, d.actions, dataclasses.replace(cfg, flat_restarts=0), jax.random.PRNGKey(7),
+                      done=d.done, verbose=False)
+    assert float(on.best_loss[0]) < float(on.mean_loss[0]) - cfg.min_improvement
+    np.testing.assert_array_equal(on.flat, off.flat)
+    np.testing.assert_array_equal(on.best_loss, off.best_loss)
+
+
 def test_masked_paddle_gives_no_second_object(paddle, breakout_data):
     # Eq. (4): with the learned paddle masked out, the primitive actions have
     # no further object (the ball's motion is not driven by the actions).
