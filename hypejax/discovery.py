@@ -848,12 +848,12 @@ def discover(
                     f"F1 {f1_np[i]:.3f} mean loss {fit_np.mean():+.3f} ({time.perf_counter() - t0:.2f} s)",
                     flush=True,
                 )
-            # Progress is judged on the mean of the better half: the single best
-            # of a generation is a noisy draw (windows are resampled), and one
-            # lucky draw would otherwise stop the run early.
             tied = tied + 1 if tied == g and np.ptp(fit_np) <= config.min_improvement else tied
             if flat_left and config.flat_patience and tied == config.flat_patience:
                 break
+            # Progress is judged on the mean of the better half: the single best
+            # of a generation is a noisy draw (windows are resampled), and one
+            # lucky draw would otherwise stop the run early.
             elite = float(np.sort(fit_np)[: max(1, P // 2)].mean())
             if elite < best_run - config.min_improvement:
                 best_run, since = elite, 0
