@@ -248,7 +248,8 @@ class DiscoveryConfig:
             raise ValueError(f"DiscoveryConfig.changes must be one of {CHANGES}, got {self.changes!r}")
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"DiscoveryConfig.algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
-        for name, lo in (("population", 2), ("generations", 1), ("window", 3), ("num_windows", 1), ("chunk", 1), ("patience", 1)):
+        for name, lo in (("population", 2), ("generations", 1), ("window", 3), ("num_windows", 1), ("chunk", 1),
+                         ("patience", 1), ("restarts", 0), ("flat_patience", 0), ("flat_restarts", 0)):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"DiscoveryConfig.{name} must be an int >= {lo}, got {v!r}")
@@ -256,10 +257,6 @@ class DiscoveryConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0 (px), got {v!r}")
-        for name in ("restarts", "flat_patience", "flat_restarts"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0, got {v!r}")
         if not isinstance(self.f1_tolerance, int) or self.f1_tolerance < 0:
             raise ValueError(f"DiscoveryConfig.f1_tolerance must be an int >= 0, got {self.f1_tolerance!r}")
         if not (isinstance(self.change_weight, (int, float)) and np.isfinite(self.change_weight)
@@ -828,7 +825,7 @@ def discover(
         key, k_mean, k_es = jax.random.split(key, 3)
         mean = flat0 if run == 0 else ex.flatten_params(ex.init_extractor(k_mean, ecfg))
         state = strong(es.init(k_es, mean, es_params))
-        best_run, since, tied = np.inf, 0, 0
+        best_run, since, tied, flat = np.inf, 0, 0, False
         for g in range(config.generations):
             t0 = time.perf_counter()
             key, k_gen = jax.random.split(key)
@@ -849,7 +846,8 @@ def discover(
                     flush=True,
                 )
             tied = tied + 1 if tied == g and np.ptp(fit_np) <= config.min_improvement else tied
-            if flat_left and config.flat_patience and tied == config.flat_patience:
+            flat = bool(flat_left and config.flat_patience and tied == config.flat_patience)
+            if flat:
                 break
             # Progress is judged on the mean of the better half: the single best
             # of a generation is a noisy draw (windows are resampled), and one
@@ -863,7 +861,7 @@ def discover(
                 break
             if since >= config.patience:
                 break
-        if flat_left and config.flat_patience and tied == config.flat_patience:
+        if flat:
             # A flat start: nothing to choose from, and a fresh mean is cheaper.
             flat_left -= 1
             if verbose:
