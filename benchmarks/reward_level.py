@@ -1,7 +1,7 @@
 """The pusher's reward level learned again over a finished run's block options (issue 14).
 
-    python -m benchmarks.reward_level --run runs/pusher/seed5 [--keys 77,78] [--variants preset,hold8,hold16]
-                                      [--choices 50000] [--episodes 100]
+    python -m benchmarks.reward_level --run runs/pusher/seed5 [--keys 77,78] [--variants preset,hold8,best2]
+                                      [--choices 50000] [--episodes 100] [--budget 200000]
 
 A finished run's reward option depends on its block options and on its own
 PPO run. This keeps the run's hierarchy below its top level and learns the
@@ -13,6 +13,8 @@ top level again, once per key and variant, with
   push (its termination set) or for D steps (``duration`` D,
   ``interrupt``), on ``--choices`` PPO steps;
 * ``greedy-below``: the block options run greedily while it learns;
+* ``bestN``: N PPO runs of the preset in one vmapped program, the one that
+  earns most on shared selection episodes kept (``EvaluationConfig.seeds``);
 * ``kept``: the run's own top level, not learned again.
 
 Each is tested on ``--episodes`` episodes of 300 steps, sampled as
@@ -36,9 +38,13 @@ from hypejax import hierarchy as hi
 from hypejax import loop, presets, rollouts
 
 
-def variant_config(name: str, choices: int) -> ev.EvaluationConfig | None:
-    """The reward level's config for variant ``name`` (None: the run's own)."""
+def variant_config(name: str, choices: int, budget: int | None = None) -> ev.EvaluationConfig | None:
+    """The reward level's config for variant ``name`` (None: the run's own);
+    ``budget`` replaces the preset's PPO steps (per run) of every variant but
+    ``holdD``."""
     base = presets.PUSHER_REWARD_OPTIONS
+    if budget is not None:
+        base = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, total_timesteps=budget))
     if name == "preset":
         return base
     if name == "kept":
@@ -48,7 +54,9 @@ def variant_config(name: str, choices: int) -> ev.EvaluationConfig | None:
     if name.startswith("hold") and name[4:].isdigit() and int(name[4:]) >= 1:
         return dataclasses.replace(base, duration=int(name[4:]), interrupt=True,
                                    ppo=dataclasses.replace(base.ppo, total_timesteps=choices))
-    raise ValueError(f"unknown variant {name!r}: preset, kept, greedy-below or holdD (D >= 1)")
+    if name.startswith("best") and name[4:].isdigit() and int(name[4:]) >= 1:
+        return dataclasses.replace(base, seeds=int(name[4:]))
+    raise ValueError(f"unknown variant {name!r}: preset, kept, greedy-below, holdD or bestN (D, N >= 1)")
 
 
 def main() -> None:
@@ -58,9 +66,11 @@ def main() -> None:
     ap.add_argument("--variants", default="preset,hold8,hold16")
     ap.add_argument("--choices", type=int, default=50_000, help="PPO steps of the holdD variants")
     ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--budget", type=int, default=None,
+                    help="PPO steps per run of the preset and bestN variants (default: the preset's)")
     args = ap.parse_args()
     keys = [int(k) for k in args.keys.split(",")]
-    cfgs = {v: variant_config(v, args.choices) for v in args.variants.split(",")}
+    cfgs = {v: variant_config(v, args.choices, args.budget) for v in args.variants.split(",")}
     run = loop.load_hierarchy(args.run)
     if run.hierarchy.depth < 2:
         raise SystemExit(f"{args.run}: needs a run with a reward level above block options "
@@ -71,7 +81,7 @@ def main() -> None:
     names = top.num_options
     print(f"run {args.run}: {below.depth} levels below, the top's {names} option(s) over "
           f"{below.num_top} lower options\n")
-    print("| key | variant | train frames | causal-test frames | test success (sampled) | greedy | use of each lower option |")
+    print("| key | variant | train frames | measuring frames (selection, causal test) | test success (sampled) | greedy | use of each lower option |")
     print("|---:|---|---:|---:|---:|---:|---|")
     for key in keys:
         k_test = jax.random.key(10_000 + key)
@@ -82,6 +92,9 @@ def main() -> None:
                 res = ev.learn_option_set(jax.random.key(key), env, params, below, top.source, top.target,
                                           top.hypotheses, cfg)
                 h, frames = below.add(res.trained), (f"{res.train_frames:,}", f"{res.eval_frames:,}")
+                if res.seed_scores:
+                    print(f"  {name}: run scores {[round(x, 5) for x in res.seed_scores]}, kept {res.seed_kept}",
+                          flush=True)
             sampled = rollouts.score_options(env, params, k_test, h, args.episodes, 300)[0]
             greedy = rollouts.score_options(env, params, k_test, h, args.episodes, 300, greedy=True)[0]
             played = rollouts.play(env, params, jax.random.key(5), h, 0, 3000)

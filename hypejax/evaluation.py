@@ -228,6 +228,15 @@ class EvaluationConfig:
         held lower option reaches its termination set (``OptionEnvConfig.hold``
         and ``interrupt``, which stay at their defaults here): a semi-MDP step
         of up to ``duration`` base steps. Frames count the base steps run.
+      seeds: PPO only: independent runs of the learner (each its own key and
+        initial parameters) trained together in one vmapped program. Each is
+        measured on the same selection episodes (``eval_envs`` x
+        ``eval_steps``, common random numbers) and the run whose options earn
+        the highest mean reward per env step over the K heads is kept; the
+        causal test then measures it on fresh episodes, so the kept run's
+        test carries no selection bias. Every run's training and selection
+        steps are charged. For an option set whose PPO runs end far apart
+        from key to key; 1 = a single run.
       name: label of the option set (error messages, reports).
     """
 
@@ -251,6 +260,7 @@ class EvaluationConfig:
     es_ladder: tuple = ()
     duration: int = 1
     interrupt: bool = False
+    seeds: int = 1
     name: str = "options"
 
     def __post_init__(self):
@@ -276,10 +286,13 @@ class EvaluationConfig:
         if not (isinstance(self.retry_failed, (int, np.integer)) and not isinstance(self.retry_failed, bool)
                 and self.retry_failed >= 0):
             raise ValueError(f"EvaluationConfig.retry_failed must be an int >= 0, got {self.retry_failed!r}")
-        for f in ("eval_envs", "eval_steps", "embed_dim", "duration"):
+        for f in ("eval_envs", "eval_steps", "embed_dim", "duration", "seeds"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"EvaluationConfig.{f} must be a positive int, got {v!r}")
+        if self.seeds > 1 and self.learner != "ppo":
+            raise ValueError(f"EvaluationConfig.seeds > 1 runs PPO several times in one vmapped program; "
+                             f"learner {self.learner!r} does not (got seeds={self.seeds})")
         if not (isinstance(self.mlp_hidden, tuple) and all(
                 isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in self.mlp_hidden)):
             raise ValueError(f"EvaluationConfig.mlp_hidden must be a tuple of layer widths >= 1, got "
@@ -485,6 +498,10 @@ class EvaluationResult:
       is the one returned unless an earlier one passed more options. With
       ``retry_failed``, one more entry per retry: ``retried`` (the option
       indices learned again), ``train_frames``, ``learned``, ``passed``.
+    seed_scores: static, PPO with ``EvaluationConfig.seeds`` > 1: each run's
+      selection score (mean reward per env step over the K heads); ``()``
+      for a single run.
+    seed_kept: static int, the index of the run kept (its highest score).
     """
 
     option_set: Any
@@ -502,6 +519,8 @@ class EvaluationResult:
     reason: str = struct.field(pytree_node=False, default="")
     name: str = struct.field(pytree_node=False, default="")
     ladder: tuple = struct.field(pytree_node=False, default=())
+    seed_scores: tuple = struct.field(pytree_node=False, default=())
+    seed_kept: int = struct.field(pytree_node=False, default=0)
 
     def summary(self) -> dict[str, Any]:
         """Host-side dict of the figures (lists of floats)."""
@@ -646,6 +665,8 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
             return make_train(config.ppo, oenv, oparams, net)(key, None, init_params)
 
         progs["train"] = jax.jit(ppo)
+        # EvaluationConfig.seeds: independent runs in one program (compiled on first use).
+        progs["train_seeds"] = jax.jit(jax.vmap(ppo, in_axes=(0, None, 0)))
     else:
         net = OptionSetPolicy(num_options=K, policy=ESOptionMLP(num_actions=A, hidden=config.es.hidden,
                                                                   inputs=config.es_inputs))
@@ -667,6 +688,7 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
         )
 
     progs["measure"] = jax.jit(measure)
+    progs["measure_seeds"] = jax.jit(jax.vmap(measure, in_axes=(None, None, 0, None)))
     return progs
 
 
@@ -750,21 +772,28 @@ def learn_option_set(
     # learners' holds are charged whole (an upper bound).
     hold = config.duration
     ladder: list[dict] = []
+    seed_scores, seed_kept = (), 0
     if config.learner == "ppo":
-        progs = _programs(env, dataclasses.replace(config, name=""), _OEnvKey(oenv))
+        progs = _programs(env, dataclasses.replace(config, name="", seeds=1), _OEnvKey(oenv))
         net = progs["net"]
-        if init_params is None:
-            # Always pass parameters, so a warm start reuses the same program.
-            k_train, k_init = jax.random.split(k_train)
-            init_params = net.init(k_init, jnp.zeros((oenv.obs_size,), jnp.float32))
-        out = progs["train"](k_train, oparams, init_params)
-        check_finite(out, f"option set {config.name!r} (PPO)")
-        params, metrics = out.params, out.metrics
-        train_frames = int(np.asarray(metrics["base_steps"], np.int64).sum())
+        zeros = jnp.zeros((oenv.obs_size,), jnp.float32)
+        eval_frames = 0
+        if config.seeds == 1:
+            if init_params is None:
+                # Always pass parameters, so a warm start reuses the same program.
+                k_train, k_init = jax.random.split(k_train)
+                init_params = net.init(k_init, zeros)
+            out = progs["train"](k_train, oparams, init_params)
+            check_finite(out, f"option set {config.name!r} (PPO)")
+            params, metrics = out.params, out.metrics
+            train_frames = int(np.asarray(metrics["base_steps"], np.int64).sum())
+        else:
+            params, metrics, train_frames, eval_frames, seed_scores, seed_kept = _best_of_seeds(
+                progs, net, k_train, oparams, init_params, zeros, config)
         r_learned, h_learned, x_learned, n_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
         r_random, h_random, _, n_random = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
         causal = causal_test(r_learned, r_random, _threshold(config))
-        eval_frames = _steps(n_learned) + _steps(n_random)
+        eval_frames += _steps(n_learned) + _steps(n_random)
     else:
         rungs = config.es_ladder or (PolicyClass(config.es_inputs, config.es.hidden, config.es.max_frames),)
         train_frames, eval_frames, best = 0, 0, None
@@ -838,7 +867,34 @@ def learn_option_set(
         frames=int(train_frames + eval_frames), train_frames=int(train_frames),
         eval_frames=int(eval_frames), wall_time=time.perf_counter() - t0,
         reason=reason, name=config.name, ladder=tuple(ladder),
+        seed_scores=seed_scores, seed_kept=seed_kept,
     )
+
+
+def _best_of_seeds(progs: dict, net: Any, key: jax.Array, oparams: Any, init_params: Any, zeros: jax.Array,
+                   config: EvaluationConfig) -> tuple[Any, dict, int, int, tuple, int]:
+    """``config.seeds`` PPO runs in one vmapped program; the one whose heads
+    earn the highest mean reward per env step on shared selection episodes.
+    Returns its (params, metrics), the training steps of all runs, the
+    selection steps of all runs, every run's score and the kept index."""
+    n = config.seeds
+    k_runs, k_sel = jax.random.split(key)
+    pairs = jax.vmap(jax.random.split)(jax.random.split(k_runs, n))  # [n, 2]: (train, init) per run
+    k_train, k_init = pairs[:, 0], pairs[:, 1]
+    if init_params is None:
+        inits = jax.vmap(net.init, in_axes=(0, None))(k_init, zeros)
+    else:
+        # A warm start: every run starts from the same parameters, on its own key.
+        inits = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), init_params)
+    out = progs["train_seeds"](k_train, oparams, inits)
+    check_finite(out, f"option set {config.name!r} (PPO, {n} seeds)")
+    r_sel, _, _, n_sel = progs["measure_seeds"](k_sel, oparams, out.params, jnp.bool_(False))
+    scores = np.asarray(r_sel, np.float64).mean(axis=1)
+    best = int(np.argmax(scores))
+    pick = lambda x: x[best]
+    train_frames = int(np.asarray(out.metrics["base_steps"], np.int64).sum())
+    return (jax.tree.map(pick, out.params), jax.tree.map(pick, out.metrics), train_frames, _steps(n_sel),
+            tuple(float(x) for x in scores), best)
 
 
 def brax_arguments(config: EvaluationConfig) -> dict:

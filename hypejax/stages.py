@@ -525,8 +525,12 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
             learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
             diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(), confirmed=confirmed,
             **({} if reward else {"policy_classes": [dict(r) for r in res.ladder]}),
+            **({"seed_scores": _rounded(res.seed_scores, 5), "seed_kept": res.seed_kept} if res.seed_scores else {}),
             wall_s=round(time.perf_counter() - t0, 2))
     near = f" (near {cand.partner})" if reward else ""
+    if res.seed_scores:
+        out.say(f"evaluation {cand.source} -> {target['target']}: {len(res.seed_scores)} PPO runs score "
+                f"{_rounded(res.seed_scores, 4)} on the selection episodes; run {res.seed_kept} kept")
     out.say(f"evaluation {cand.source} -> {target['target']}{near}: diff "
             f"{_rounded(causal.diff, 4 if reward else 3)} -> "
             f"{'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")

@@ -157,6 +157,27 @@ def test_scaled_multiplies_every_training_budget_and_nothing_else():
         TINY.scaled(0.0)
 
 
+def test_seeds_learn_independent_runs_charge_them_all_and_keep_the_best(pusher, tiny_result):
+    env, params = pusher
+    cfg = dataclasses.replace(TINY, seeds=3)
+    args = (env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0), GRIPPER, cfg)
+    res = ev.learn_option_set(jax.random.key(0), *args)
+    assert tiny_result.seed_scores == ()
+    # Every run's training, every run's selection episodes, then the causal test of the kept one.
+    assert res.train_frames == 3 * TINY.ppo.num_updates * TINY.ppo.batch_size
+    assert res.eval_frames == (3 + 2) * TINY.eval_envs * TINY.eval_steps
+    assert len(res.seed_scores) == 3 and res.seed_kept == int(np.argmax(res.seed_scores))
+    assert res.metrics["total_loss"].shape == (TINY.ppo.num_updates,)
+    again = ev.learn_option_set(jax.random.key(0), *args)
+    assert again.seed_scores == res.seed_scores
+    for x, y in zip(jax.tree.leaves(res.trained.params), jax.tree.leaves(again.trained.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="seeds"):
+        dataclasses.replace(TINY, seeds=0)
+    with pytest.raises(ValueError, match="seeds"):
+        ev.EvaluationConfig(learner="es", seeds=2)
+
+
 def test_retry_failed_relearns_exactly_the_failed_heads(pusher, tiny_result):
     env, params = pusher
     failed = np.flatnonzero(~np.asarray(tiny_result.causal.passed))
