@@ -16,7 +16,8 @@ runs next, and every stage is a pure function ``stage(ctx, state, key) ->
                 primitive actions
         (the pusher: the reward object, Sec. IV.A, once per D; a reward
         level below the threshold is learned again, max_relearns times,
-        and then the loop ends on the best: nothing joins above it)
+        then over the level below learned again, relearn_below times, and
+        then the loop ends on the best: nothing joins above it)
         every source tried without a new object: record more data, retry
 
 Perception: ``"pixels"``: positions come ONLY from extractors the loop learned
@@ -175,6 +176,14 @@ class HyPEConfig:
     relearn_scale: float = 2.0
     """Each re-learn gets this many times the training budget of the try before
     (``EvaluationConfig.scaled``)."""
+    relearn_below: int = 0
+    """Times the object level a reward level chooses among is learned again
+    (from its own hypotheses, on a fresh key and its own budget) once every
+    try of the reward level over it scored below the threshold or failed
+    Eq. (8); the reward level is then learned over the new level, with its
+    ``max_relearns`` tries again. The options below set what the reward level
+    can reach, and two learns of one option set differ. The best-scoring reward
+    level over any of them is kept."""
     max_stages: int | None = None
     """Stop after this many stages in this call (not hashed: the run resumes)."""
 
@@ -204,6 +213,8 @@ class HyPEConfig:
             bad("remnant_retries", "an int >= 0")
         if not (is_int(self.max_relearns) and self.max_relearns >= 0):
             bad("max_relearns", "an int >= 0")
+        if not (is_int(self.relearn_below) and self.relearn_below >= 0):
+            bad("relearn_below", "an int >= 0")
         if not (np.isfinite(self.relearn_scale) and self.relearn_scale > 0):
             bad("relearn_scale", "a finite number > 0")
         if self.max_stages is not None and not (is_int(self.max_stages) and self.max_stages >= 0):

@@ -285,11 +285,17 @@ PUSHER_LOOP = HyPEConfig(
     score_batch=8,
     score_steps=300,
     frame_budget=5_000_000,
-    max_iterations=6,
+    # gripper, block, reward level twice; block again and the reward level
+    # over it twice (relearn_below).
+    max_iterations=7,
     # A reward level below 0.9 is learned once more on twice the budget
     # (400k): on four block sets whose first reward option scored 0.53-0.78,
     # the one learned on 400k succeeded in 0.78-0.89 of test episodes.
     max_relearns=1,
+    # Below 0.9 on both tries, the block options set the ceiling (a push
+    # head that moves the block the wrong way, or a direction missing):
+    # learn the block level once more and the reward level over it.
+    relearn_below=1,
     # From pixels the gripper's readout can sit on the centroid of its U,
     # 2.5 px below its box's centre; its (11, 11) mask then leaves its top
     # rows, and the search from it finds them (RESULTS.md, pixel seed 4).

@@ -97,8 +97,12 @@ class LoopState:
     stage name; ``curve``: ``(frames, best extrinsic score)`` pairs;
     ``reward_data``: len(data) when the reward object was last tried;
     ``relearns``: times the reward level was learned again (``max_relearns``);
-    ``kept``: ``(score, hierarchy, levels)`` of the best-scoring reward level
-    while a new one is learned, or (); ``partners``: the objects reward levels
+    ``kept``: ``(score, hierarchy, levels, objects)`` of the best-scoring
+    reward level while a new one is learned, or (); ``below``: the candidate
+    H's latest object level was learned from, and ``below_relearns`` the
+    times it was learned again under a reward level (``relearn_below``);
+    ``pending``: the reward candidate waiting while that level is learned
+    again; ``partners``: the objects reward levels
     bring their source to (:class:`LearnedObject`: ``level`` the reward
     level's, ``f1`` the reward proposal's Eq. 3; from pixels found by the
     partner search), which no level controls; ``hold_mean``: random play's
@@ -124,6 +128,9 @@ class LoopState:
     reward_data: int = -1
     relearns: int = 0
     kept: tuple = ()
+    below: Candidate | None = None
+    below_relearns: int = 0
+    pending: Candidate | None = None
     partners: tuple = ()
     hold_mean: float = 0.0
     holds_tried: tuple = ()
@@ -501,8 +508,10 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
         if s.relearns:
             econf = econf.scaled(cfg.relearn_scale ** s.relearns)
     else:
-        src_p = s.sources()[s.source][1]
-        sub = _controller(ctx, s, cand.source)
+        # By name: a level learned again under a reward level (relearn_below)
+        # is not at the BFS position the loop has moved on to.
+        src_p = dict(s.sources()).get(cand.source)
+        sub = _controller(ctx, s, cand.source) if src_p is not None else None
         # discover skips sources off the chain; a candidate built by hand, or
         # one in a checkpoint written before that, still meets this guard.
         if sub is None:
@@ -540,11 +549,20 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
             s = _improve_reward(ctx, s, out, cand, None, "failed the causal test (Eq. 8)")
             if s.candidate is None and not s.finished:
                 s, out = _sources_exhausted(ctx, s, out, "reward option set failed the causal test")
+        elif s.pending is not None:
+            # The level below a reward level, learned again, failed: back to H as it was.
+            best = s.kept[0]
+            s = _restore_kept(dataclasses.replace(s, pending=None), out)
+            why = f"{cand.name}'s options learned again failed the causal test"
+            if best is None:
+                s, out = _sources_exhausted(ctx, s, out, why)
+            else:
+                s = finish(s, out, f"the best reward level scores {best:.3f} < {cfg.reward_threshold} and {why}")
         else:
             s, out = _next_source(ctx, s, out, "causal test failed")
     else:
         if not reward:
-            s = dataclasses.replace(s, objects=s.objects + (
+            s = dataclasses.replace(s, below=cand, objects=s.objects + (
                 LearnedObject(cand.name, cand.source, level, cand.f1, cand.perception),))
         lvl = Level(cand.name, cand.source, cand.partner if reward else cand.name, cand.kind)
         s = _add_level(ctx, s, out, res, lvl, key, cand)
@@ -615,6 +633,10 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
         # Nothing joins the chain above a reward level, so data recorded
         # with it could change no later decision: learn it again or stop.
         return _improve_reward(ctx, s, out, cand, best_bound, f"scores {best_bound:.3f} < {cfg.reward_threshold}")
+    if s.pending is not None:
+        # Learned again for the reward level waiting above it: its hypothesis
+        # does not depend on which options below recorded the data.
+        return dataclasses.replace(s, candidate=s.pending, pending=None)
     return dataclasses.replace(s, needs_data=True)
 
 
@@ -661,13 +683,14 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
     Eq. 8 and is not on H; else it is H's top level and scored ``score``).
     Alg. 1 may improve a level while the loop runs: learn it again from
     scratch with ``relearn_scale`` times the budget of the last try, up to
-    ``max_relearns`` times, keeping the best-scoring level; then stop on the
-    best (candidate None and not finished: no reward level was ever
-    confirmed, the caller goes on)."""
+    ``max_relearns`` times, keeping the best-scoring level; then learn the
+    object level it chooses among again (``relearn_below`` times) and the
+    reward level over that; then stop on the best (candidate None and not
+    finished: no reward level was ever confirmed, the caller goes on)."""
     cfg, kept = ctx.config, s.kept
     if score is not None:
-        if not kept or score > kept[0]:
-            kept = (float(score), s.hierarchy, s.levels)
+        if not kept or kept[0] is None or score > kept[0]:
+            kept = (float(score), s.hierarchy, s.levels, s.objects)
         s = dataclasses.replace(s, hierarchy=hi.hierarchy(s.hierarchy.num_primitives, tuple(s.hierarchy.levels[:-1])),
                                 levels=s.levels[:-1])
     s = dataclasses.replace(s, candidate=None, kept=kept)
@@ -678,21 +701,40 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
         out.say(f"the reward level {why}: learning it again with {factor:g}x the budget "
                 f"({s.relearns + 1} of {cfg.max_relearns})")
         return dataclasses.replace(s, candidate=cand, relearns=s.relearns + 1)
+    below = s.below
+    if (s.below_relearns < cfg.relearn_below and below is not None and s.levels
+            and s.levels[-1].name == below.name == cand.source):
+        # The reward level's ceiling is set by the options it chooses among:
+        # learn that level again (a fresh key: the stage index) and the
+        # reward level over it.
+        out.log("relearn_below", target=below.name, attempt=s.below_relearns + 1, relearn_below=cfg.relearn_below,
+                why=why, kept_score=kept[0] if kept else None)
+        out.say(f"the reward level {why} after {s.relearns + 1} tries: learning {below.name}'s options again "
+                f"({s.below_relearns + 1} of {cfg.relearn_below}), then the reward level over them")
+        # No reward level confirmed yet: H as it is now is kept (score None),
+        # to go back to should nothing over the new level be confirmed either.
+        kept = kept or (None, s.hierarchy, s.levels, s.objects)
+        return dataclasses.replace(
+            s, hierarchy=hi.hierarchy(s.hierarchy.num_primitives, tuple(s.hierarchy.levels[:-1])),
+            levels=s.levels[:-1], objects=tuple(o for o in s.objects if o.name != below.name),
+            candidate=below, pending=cand, relearns=0, below_relearns=s.below_relearns + 1, kept=kept)
     if not kept:
         return s
-    best = kept[0]
-    return finish(_restore_kept(s, out), out, f"the best reward level scores {best:.3f} < {cfg.reward_threshold} "
-                                              "and no level can be added above it")
+    if kept[0] is None:
+        return _restore_kept(s, out)  # no reward level was ever confirmed: the caller goes on
+    return finish(_restore_kept(s, out), out, f"the best reward level scores {kept[0]:.3f} < "
+                                              f"{cfg.reward_threshold} and no level can be added above it")
 
 
 def _restore_kept(s: LoopState, out: Events) -> LoopState:
     """Put the kept best reward level back on top of H (no-op without one)."""
     if not s.kept:
         return s
-    score, h, levels = s.kept
+    score, h, levels, *objects = s.kept  # checkpoints written before relearn_below hold no objects
     out.log("kept", object=levels[-1].name, score=score, relearns=s.relearns)
-    return dataclasses.replace(s, hierarchy=h, levels=levels, kept=(), candidate=None,
-                               curve=s.curve + ((s.frames, score),))
+    curve = s.curve if score is None else s.curve + ((s.frames, score),)
+    return dataclasses.replace(s, hierarchy=h, levels=levels, objects=objects[0] if objects else s.objects, kept=(),
+                               candidate=None, pending=None, curve=curve)
 
 
 def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, int]:

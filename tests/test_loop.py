@@ -375,7 +375,47 @@ def test_a_reward_level_below_the_threshold_is_learned_again_with_twice_the_budg
     assert len(scores) == 2 and state.curve[-1][1] == max(scores)
 
 
+def test_a_reward_level_below_the_threshold_on_every_try_has_the_level_below_it_learned_again(tmp_path):
+    # Threshold 2.0: no reward level reaches it. max_relearns 0, relearn_below 1.
+    cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=6, relearn_below=1)
+    ctx, state, _ = _at_reward_candidate(cfg)
+    cand, gripper_cand, n_data = state.candidate, state.below, len(state.data)
+    assert gripper_cand.name == "s0" and gripper_cand.hypotheses is not None
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(2))
+    first = [f["best"] for e, f in events if e == "added"]
+    again = [f for e, f in events if e == "relearn_below"]
+    assert len(again) == 1 and again[0]["target"] == "s0" and again[0]["kept_score"] == first[0]
+    # The gripper level is off H with the reward level above it; the same
+    # gripper candidate is next, and the reward candidate waits.
+    assert not state.finished and state.hierarchy.depth == 0 and state.levels == () and state.objects == ()
+    assert state.candidate == gripper_cand and state.pending == cand and state.below_relearns == 1
+    assert state.kept[0] == first[0] and state.kept[1].depth == 2 and [o.name for o in state.kept[3]] == ["s0"]
+    assert loop.next_stage(state)[0] == "evaluate_s0"
+    checkpoint.save_tree(tmp_path / "s", state)
+    back, _ = checkpoint.load_tree(tmp_path / "s")
+    for a, b in ((back.pending, state.pending), (back.candidate, state.candidate)):
+        assert (a.kind, a.source, a.name, a.partner) == (b.kind, b.source, b.name, b.partner)
+        np.testing.assert_array_equal(np.asarray(a.hypotheses.means), np.asarray(b.hypotheses.means))
+    assert [o.name for o in back.kept[3]] == ["s0"]
+    gripper_frames = dict(back.ledger)["evaluate_s0"]
+    state, events = stages.evaluate(ctx, back, jax.random.PRNGKey(3))
+    # Learned again on its own budget, then straight to the waiting reward
+    # candidate: no data is recorded in between.
+    assert dict(state.ledger)["evaluate_s0"] == 2 * gripper_frames
+    assert state.hierarchy.depth == 1 and [o.name for o in state.objects] == ["s0"] and state.pending is None
+    assert state.candidate == cand and loop.next_stage(state)[0] == "evaluate_reward" and len(state.data) == n_data
+    assert_trees_equal(state.kept[1].levels[0].hypotheses, state.hierarchy.levels[0].hypotheses)
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(4))
+    second = [f["best"] for e, f in events if e == "added"]
+    # Nothing left to learn again: the loop ends on the better reward level.
+    assert state.finished and not state.success and "best reward level" in state.reason
+    assert state.hierarchy.depth == 2 and state.levels[-1].kind == "reward" and state.kept == ()
+    assert [o.name for o in state.objects] == ["s0"] and state.curve[-1][1] == max(first + second)
+
+
 def test_max_relearns_and_relearn_scale_are_validated():
+    with pytest.raises(ValueError, match="relearn_below"):
+        tiny_pusher(relearn_below=-1)
     with pytest.raises(ValueError, match="max_relearns"):
         tiny_pusher(max_relearns=-1)
     with pytest.raises(ValueError, match="relearn_scale"):
