@@ -551,13 +551,10 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
                 s, out = _sources_exhausted(ctx, s, out, "reward option set failed the causal test")
         elif s.pending is not None:
             # The level below a reward level, learned again, failed: back to H as it was.
-            best = s.kept[0]
-            s = _restore_kept(dataclasses.replace(s, pending=None), out)
             why = f"{cand.name}'s options learned again failed the causal test"
-            if best is None:
+            s = _end_on_kept(cfg, s, out, why)
+            if not s.finished:
                 s, out = _sources_exhausted(ctx, s, out, why)
-            else:
-                s = finish(s, out, f"the best reward level scores {best:.3f} < {cfg.reward_threshold} and {why}")
         else:
             s, out = _next_source(ctx, s, out, "causal test failed")
     else:
@@ -691,8 +688,7 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
     if score is not None:
         if not kept or kept[0] is None or score > kept[0]:
             kept = (float(score), s.hierarchy, s.levels, s.objects)
-        s = dataclasses.replace(s, hierarchy=hi.hierarchy(s.hierarchy.num_primitives, tuple(s.hierarchy.levels[:-1])),
-                                levels=s.levels[:-1])
+        s = _without_top(s)
     s = dataclasses.replace(s, candidate=None, kept=kept)
     if s.relearns < cfg.max_relearns:
         factor = float(cfg.relearn_scale ** (s.relearns + 1))
@@ -715,15 +711,28 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
         # to go back to should nothing over the new level be confirmed either.
         kept = kept or (None, s.hierarchy, s.levels, s.objects)
         return dataclasses.replace(
-            s, hierarchy=hi.hierarchy(s.hierarchy.num_primitives, tuple(s.hierarchy.levels[:-1])),
-            levels=s.levels[:-1], objects=tuple(o for o in s.objects if o.name != below.name),
+            _without_top(s), objects=tuple(o for o in s.objects if o.name != below.name),
             candidate=below, pending=cand, relearns=0, below_relearns=s.below_relearns + 1, kept=kept)
     if not kept:
         return s
-    if kept[0] is None:
-        return _restore_kept(s, out)  # no reward level was ever confirmed: the caller goes on
-    return finish(_restore_kept(s, out), out, f"the best reward level scores {kept[0]:.3f} < "
-                                              f"{cfg.reward_threshold} and no level can be added above it")
+    return _end_on_kept(cfg, s, out, "no level can be added above it")
+
+
+def _without_top(s: LoopState) -> LoopState:
+    """H and its level records without the top level."""
+    return dataclasses.replace(s, hierarchy=hi.hierarchy(s.hierarchy.num_primitives, tuple(s.hierarchy.levels[:-1])),
+                               levels=s.levels[:-1])
+
+
+def _end_on_kept(cfg: Any, s: LoopState, out: Events, why: str) -> LoopState:
+    """Put the kept level back on H and finish on its score; if no reward
+    level was ever confirmed (score None), put H back and leave the loop
+    unfinished: the caller goes on."""
+    best = s.kept[0]
+    s = _restore_kept(s, out)
+    if best is None:
+        return s
+    return finish(s, out, f"the best reward level scores {best:.3f} < {cfg.reward_threshold} and {why}")
 
 
 def _restore_kept(s: LoopState, out: Events) -> LoopState:
