@@ -15,6 +15,8 @@ top level again, once per key and variant, with
 * ``greedy-below``: the block options run greedily while it learns;
 * ``bestN``: N PPO runs of the preset in one vmapped program, the one that
   earns most on shared selection episodes kept (``EvaluationConfig.seeds``);
+* ``below``: the top level also sees the gripper, the source of the block
+  options it chooses among (``OptionEnvConfig.observe_below``);
 * ``kept``: the run's own top level, not learned again.
 
 Each is tested on ``--episodes`` episodes of 300 steps, sampled as
@@ -49,6 +51,8 @@ def variant_config(name: str, choices: int, budget: int | None = None) -> ev.Eva
         return base
     if name == "kept":
         return None
+    if name == "below":
+        return dataclasses.replace(base, option_env=dataclasses.replace(base.option_env, observe_below=True))
     if name == "greedy-below":
         return dataclasses.replace(base, option_env=dataclasses.replace(base.option_env, greedy_below=True))
     if name.startswith("hold") and name[4:].isdigit() and int(name[4:]) >= 1:
@@ -56,7 +60,7 @@ def variant_config(name: str, choices: int, budget: int | None = None) -> ev.Eva
                                    ppo=dataclasses.replace(base.ppo, total_timesteps=choices))
     if name.startswith("best") and name[4:].isdigit() and int(name[4:]) >= 1:
         return dataclasses.replace(base, seeds=int(name[4:]))
-    raise ValueError(f"unknown variant {name!r}: preset, kept, greedy-below, holdD or bestN (D, N >= 1)")
+    raise ValueError(f"unknown variant {name!r}: preset, kept, below, greedy-below, holdD or bestN (D, N >= 1)")
 
 
 def main() -> None:

@@ -52,6 +52,10 @@ class OptionSet:
         termination set (Eq. 5) was reached on the last transition.
       pos_scale, vel_scale, rel_scale: static feature scales (see
         ``object_features``; ``rel_scale`` None: ``pos_scale``).
+      observe_below: static; the policy also sees the position of the
+        level below's source (``object_features``' ``below`` rows): the
+        object through which the options it chooses act. Needs a level below
+        whose source is a located object.
       name: static label (e.g. "paddle").
     """
 
@@ -67,15 +71,19 @@ class OptionSet:
     vel_scale: float = struct.field(pytree_node=False, default=4.0)
     rel_scale: float | None = struct.field(pytree_node=False, default=None)
     name: str = struct.field(pytree_node=False, default="")
+    observe_below: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def num_options(self) -> int:
         return self.hypotheses.num
 
-    def logits(self, k: jax.Array, src, tar, src_prev, tar_prev) -> jax.Array:
-        """Logits float32[num_actions] of option k given object positions."""
+    def logits(self, k: jax.Array, src, tar, src_prev, tar_prev, below=None) -> jax.Array:
+        """Logits float32[num_actions] of option k given object positions
+        (``below``: the level below's source, used with ``observe_below``)."""
+        if self.observe_below and below is None:
+            raise ValueError(f"option set {self.name!r} observes the level below: pass its source's position")
         feats = object_features(src, tar, src_prev, tar_prev, self.pos_scale, self.vel_scale,
-                                self.rel_scale)
+                                self.rel_scale, below if self.observe_below else None)
         logits, _ = self.policy.apply(self.params, option_observation(k, self.num_options, feats))
         return logits
 
@@ -147,6 +155,12 @@ def hierarchy(num_primitives: int, levels: tuple = ()) -> Hierarchy:
             raise ValueError(
                 f"level {i + 1} chooses among {lvl.num_actions} actions but level {i} "
                 f"has {below} options"
+            )
+        if lvl.observe_below and (i == 0 or levels[i - 1].source.abstract):
+            raise ValueError(
+                f"level {i + 1} ({lvl.name!r}) observes the level below's source, but "
+                + ("it chooses among primitive actions" if i == 0 else
+                   f"level {i}'s source is the abstract action object")
             )
         below = lvl.num_options
     return Hierarchy(levels=tuple(levels), num_primitives=num_primitives)
@@ -231,7 +245,8 @@ def act(
     choice, for_option, counter = [None] * n, [None] * n, [None] * n
     for i in reversed(range(n)):
         lvl = h.levels[i]
-        logits = lvl.logits(opt, src[i], tar[i], hstate.prev_src[i], hstate.prev_tar[i])
+        logits = lvl.logits(opt, src[i], tar[i], hstate.prev_src[i], hstate.prev_tar[i],
+                            src[i - 1] if lvl.observe_below else None)
         new = jnp.argmax(logits) if greedy else jax.random.categorical(keys[i], logits)
         new = new.astype(jnp.int32)
         held, count = hstate.choice[i], hstate.counter[i]

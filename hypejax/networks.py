@@ -27,6 +27,9 @@ from hypejax.initializers import orthogonal
 # Order of the features psi_l in :func:`object_features`.
 FEATURE_NAMES = ("source", "target", "relative", "source_velocity", "target_velocity")
 NUM_FEATURES = len(FEATURE_NAMES)
+# Rows :func:`object_features` appends when given the position of the object
+# the level below acts through (``OptionSet.observe_below``).
+BELOW_FEATURE_NAMES = ("below", "below_relative")
 COORDINATES = ("row", "col")
 # One name per scalar of the flattened features, e.g. "relative.col".
 SCALAR_NAMES = tuple(f"{f}.{c}" for f in FEATURE_NAMES for c in COORDINATES)
@@ -59,8 +62,10 @@ def object_features(
     pos_scale: float = 84.0,
     vel_scale: float = 4.0,
     rel_scale: float | None = None,
+    below: Any = None,
 ) -> jax.Array:
-    """Features psi_l(phi_src, phi_tar) of Eq. (7): float32[L=5, 2].
+    """Features psi_l(phi_src, phi_tar) of Eq. (7): float32[L=5, 2], or
+    float32[7, 2] with ``below``.
 
     Rows: source position, target position, target - source, source velocity,
     target velocity (velocities are the last one-step displacements
@@ -71,6 +76,13 @@ def object_features(
     that decide an interaction (is the ball left or right of the paddle?)
     visible to a policy searched by CMA-ES, whose initial weights are O(1).
     All inputs float[2] (row, col) pixels.
+
+    ``below`` (float[2] pixels, optional): the position of the object the
+    options one level down act through (under a reward level over block
+    options, the gripper). It adds two rows, ``below / pos_scale`` and
+    ``(below - src) / rel_scale`` (:data:`BELOW_FEATURE_NAMES`). Eq. (7)
+    gives a level only its source and target; which of the options below
+    can act at once (the gripper already beside the block) is not in them.
     """
     rel_scale = pos_scale if rel_scale is None else rel_scale
     src, tar, src_prev, tar_prev = (
@@ -79,15 +91,19 @@ def object_features(
     for name, x in (("src", src), ("tar", tar), ("src_prev", src_prev), ("tar_prev", tar_prev)):
         if x.shape != (2,):
             raise ValueError(f"{name} must be a (row, col) position of shape (2,), got {x.shape}")
-    return jnp.stack(
-        [
-            src / pos_scale,
-            tar / pos_scale,
-            (tar - src) / rel_scale,
-            (src - src_prev) / vel_scale,
-            (tar - tar_prev) / vel_scale,
-        ]
-    )
+    rows = [
+        src / pos_scale,
+        tar / pos_scale,
+        (tar - src) / rel_scale,
+        (src - src_prev) / vel_scale,
+        (tar - tar_prev) / vel_scale,
+    ]
+    if below is not None:
+        below = jnp.asarray(below, jnp.float32)
+        if below.shape != (2,):
+            raise ValueError(f"below must be a (row, col) position of shape (2,), got {below.shape}")
+        rows += [below / pos_scale, (below - src) / rel_scale]
+    return jnp.stack(rows)
 
 
 def _check_flat(x: jax.Array, name: str) -> jax.Array:

@@ -19,7 +19,7 @@ from flax import struct
 from envs.core import Box, Environment
 from hypejax import rewards
 from hypejax.hierarchy import Hierarchy, HState, act, init_hstate
-from hypejax.networks import NUM_FEATURES, object_features, option_observation
+from hypejax.networks import BELOW_FEATURE_NAMES, NUM_FEATURES, object_features, option_observation
 from hypejax.perception import Perception, locate
 from hypejax.proposal import Hypotheses
 
@@ -71,6 +71,10 @@ class OptionEnvConfig:
         whichever comes first (a semi-MDP step, as ``OptionSet.interrupt``
         runs it). Needs a hierarchy of depth >= 1 (primitive actions have no
         termination set).
+      observe_below: the level being learned also sees the position of the
+        hierarchy's top-level source (``object_features``' ``below`` rows),
+        the object its actions act through; e.g. a reward level over block
+        options sees the gripper. Needs a top level whose source is located.
     """
 
     switch_every: int = 50
@@ -87,6 +91,7 @@ class OptionEnvConfig:
     end_on_life_loss: bool = False
     hold: int = 1
     interrupt: bool = False
+    observe_below: bool = False
 
     def __post_init__(self):
         if isinstance(self.hold, bool) or not isinstance(self.hold, int) or self.hold < 1:
@@ -181,6 +186,10 @@ class OptionEnv(Environment):
             raise ValueError(f"no hypotheses to learn: {params.hypotheses.reason}")
         if params.target.abstract:
             raise ValueError("the target object must be located, not 'action'")
+        if config.observe_below and not (params.hierarchy.depth and not params.hierarchy.levels[-1].source.abstract):
+            raise ValueError("observe_below needs a level below whose source is a located object; "
+                             + ("the hierarchy is empty" if not params.hierarchy.depth else
+                                "its top level's source is the abstract action object"))
         if config.interrupt and not params.hierarchy.depth:
             raise ValueError("interrupt needs options below (a hierarchy of depth >= 1): primitive actions "
                              "have no termination set")
@@ -217,7 +226,7 @@ class OptionEnv(Environment):
 
     @property
     def obs_size(self) -> int:
-        return self.num_options + 2 * NUM_FEATURES
+        return self.num_options + 2 * (NUM_FEATURES + (len(BELOW_FEATURE_NAMES) if self.config.observe_below else 0))
 
     def state_space(self, params: Any) -> Box:
         return Box(-jnp.inf, jnp.inf, (self.obs_size,), jnp.float32)
@@ -371,9 +380,11 @@ class OptionEnv(Environment):
     def state_obs(self, state: OptionEnvState, params: OptionEnvParams) -> jax.Array:
         src = locate(params.source, state.base_obs, state.last_action)
         tar = locate(params.target, state.base_obs, state.last_action)
+        below = (locate(params.hierarchy.levels[-1].source, state.base_obs, state.last_action)
+                 if self.config.observe_below else None)
         feats = object_features(
             src, tar, state.prev_src, state.prev_tar, self.config.pos_scale, self.config.vel_scale,
-            self.config.rel_scale,
+            self.config.rel_scale, below,
         )
         return option_observation(state.k, self.num_options, feats)
 

@@ -408,6 +408,98 @@ def test_rel_scale_divides_only_the_offset():
     np.testing.assert_allclose(np.delete(np.asarray(b), 2, 0), np.delete(np.asarray(a), 2, 0))
 
 
+def test_below_rows_are_the_lower_source_and_its_offset_and_leave_the_others():
+    from hypejax.networks import BELOW_FEATURE_NAMES, object_features
+
+    src, tar, below = jnp.array([70.0, 40.0]), jnp.array([50.0, 45.0]), jnp.array([72.0, 30.0])
+    a = object_features(src, tar, src - 1, tar + 2, 84.0, 4.0, rel_scale=10.0)
+    b = object_features(src, tar, src - 1, tar + 2, 84.0, 4.0, rel_scale=10.0, below=below)
+    assert b.shape == (NUM_FEATURES + len(BELOW_FEATURE_NAMES), 2)
+    np.testing.assert_allclose(b[:NUM_FEATURES], a)
+    np.testing.assert_allclose(b[NUM_FEATURES], below / 84.0)
+    np.testing.assert_allclose(b[NUM_FEATURES + 1], (below - src) / 10.0)
+    with pytest.raises(ValueError, match="below must be"):
+        object_features(src, tar, src, tar, below=jnp.zeros(3))
+
+
+class BelowPolicy(nn.Module):
+    """Hand-set, reads only the ``below`` offset: lower option 0 when the level
+    below's source is left of this level's source, else 1."""
+
+    num_options: int = 1
+
+    def __call__(self, x):
+        off = x[..., self.num_options + 2 * NUM_FEATURES + 2:][..., 1]  # (below - src).col
+        return 50.0 * jax.nn.one_hot(jnp.where(off < 0, 0, 1), 2), jnp.zeros(x.shape[:-1])
+
+
+@needs_pusher
+def test_a_level_that_observes_below_sees_the_gripper_alike_in_its_option_env_and_in_act():
+    """A top level over block options with ``observe_below``: its option env's
+    observation holds the gripper (the block level's source) and its offset
+    from the block; ``act`` gives the policy the same input, so a choice that
+    depends on where the gripper is flips with it, as it was learned."""
+    env, params = envs.make("Pusher")
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    l2 = option_set(GRIPPER, BLOCK, BLOCK_HYPS, TowardPolicy(), {}, 5)
+    h = hierarchy(5, (l1, l2))
+    tar = state_slice(4)
+    hyps = make_hypotheses([[0, 3]], 0.9)
+    op = OptionEnvParams(base=params, hierarchy=h, source=BLOCK, target=tar, hypotheses=hyps)
+    oenv = OptionEnv(env, op, OptionEnvConfig(rel_scale=10.0, observe_below=True))
+    assert oenv.obs_size == OptionEnv(env, op, OptionEnvConfig(rel_scale=10.0)).obs_size + 4
+    top = option_set(BLOCK, tar, hyps, BelowPolicy(), {}, num_actions=2, rel_scale=10.0, observe_below=True)
+    h3 = h.add(top)
+    _, s0 = oenv.reset(jax.random.key(0), op)
+    for grip_col, want in ((20, 0), (70, 1)):
+        base = s0.base_state.replace(gripper=jnp.asarray([40, grip_col], jnp.int32),
+                                     block=jnp.asarray([40, 50], jnp.int32), target=jnp.asarray([5, 40], jnp.int32))
+        obs = env.observe(base, params)
+        st = s0.replace(base_state=base, base_obs=obs, hstate=init_hstate(h, obs),
+                        prev_src=obs[2:4], prev_tar=obs[4:6])
+        x = oenv.state_obs(st, op)
+        assert x.shape == (oenv.obs_size,)
+        np.testing.assert_allclose(x[-4:], np.r_[np.asarray(obs[0:2]) / 84.0, (np.asarray(obs[0:2]) - np.asarray(obs[2:4])) / 10.0], rtol=1e-6)
+        ran = BelowPolicy().apply({}, x)[0]
+        np.testing.assert_allclose(top.logits(jnp.int32(0), obs[2:4], obs[4:6], obs[2:4], obs[4:6], obs[0:2]), ran)
+        hs = init_hstate(h3, obs)
+        _, hs = act(jax.random.key(1), h3, hs, obs, jnp.int32(0), greedy=True)
+        assert int(hs.choice[-1]) == want
+    with pytest.raises(ValueError, match="observes the level below"):
+        top.logits(jnp.int32(0), obs[2:4], obs[4:6], obs[2:4], obs[4:6])
+
+
+def test_observe_below_needs_a_located_source_one_level_down():
+    tar = state_slice(4)
+    hyps = make_hypotheses([[0, 3]], 0.9)
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    on_actions = option_set(GRIPPER, BLOCK, BLOCK_HYPS, TowardPolicy(), {}, 5, observe_below=True)
+    with pytest.raises(ValueError, match="abstract action object"):
+        hierarchy(5, (l1, on_actions))
+    first = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5,
+                       observe_below=True)
+    with pytest.raises(ValueError, match="primitive actions"):
+        hierarchy(5, (first,))
+    cfg = OptionEnvConfig(observe_below=True)
+    for h, why in ((hierarchy(5), "hierarchy is empty"), (hierarchy(5, (l1,)), "abstract action object")):
+        op = OptionEnvParams(base=None, hierarchy=h, source=GRIPPER if h.depth else primitive_actions(),
+                             target=BLOCK if h.depth else GRIPPER, hypotheses=hyps)
+        with pytest.raises(ValueError, match=why):
+            OptionEnv(envs.make("Pusher")[0], op, cfg)
+
+
+def test_observe_below_survives_a_checkpoint(tmp_path):
+    from hypejax import checkpoint
+
+    pol = lambda k, a: OptionSetPolicy(num_options=k, policy=MLPPolicy(num_actions=a, hidden=(4,)))
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, pol(5, 5), {}, 5)
+    l2 = option_set(GRIPPER, BLOCK, BLOCK_HYPS, pol(2, 5), {}, 5)
+    top = option_set(BLOCK, state_slice(4), make_hypotheses([[0, 3]], 0.9), pol(1, 2), {}, 2, observe_below=True)
+    checkpoint.save_tree(tmp_path / "h", hierarchy(5, (l1, l2, top)))
+    back = checkpoint.load_tree(tmp_path / "h")[0]
+    assert [lvl.observe_below for lvl in back.levels] == [False, False, True]
+
+
 def _ball_env(config):
     env, base_params = envs.make("Breakout-state")
     paddle = state_slice(0)
