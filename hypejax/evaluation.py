@@ -77,6 +77,7 @@ __all__ = [
     "PolicyClass",
     "controlled_inputs",
     "causal_test",
+    "weak_options",
     "learn_option_set",
     "measure_options",
     "LEARNERS",
@@ -192,6 +193,14 @@ class EvaluationConfig:
         the failed ones. A head can fail because it never met its first
         interaction in its share of the budget (one push direction of the
         pusher's block in ~1 run of 10), not because its hypothesis is wrong.
+      retry_weak: with ``retry_failed``, the options that passed Eq. (8)
+        with a margin below ``retry_weak`` times the median margin of those
+        that passed (:func:`weak_options`) are learned again alone, with the
+        failed ones; a weak option keeps its retry only where the retry
+        measures a higher margin. One push head of the pusher's block can
+        end a fraction of its siblings' rate (0.02-0.07 pushes a step
+        against ~0.23) while still passing Eq. (8): it was unlucky in its
+        share of the budget, as a failed one is. 0: off.
       eval_envs: environments run in parallel to measure the options.
       eval_steps: env steps per environment (the same for the random policy).
       eval_greedy: measure the learned option with argmax actions instead of
@@ -247,6 +256,7 @@ class EvaluationConfig:
     eps_causal: float = 0.05
     causal_test: bool = True
     retry_failed: int = 0
+    retry_weak: float = 0.0
     brax: tuple = ()
     eval_envs: int = 8
     eval_steps: int = 200
@@ -286,6 +296,12 @@ class EvaluationConfig:
         if not (isinstance(self.retry_failed, (int, np.integer)) and not isinstance(self.retry_failed, bool)
                 and self.retry_failed >= 0):
             raise ValueError(f"EvaluationConfig.retry_failed must be an int >= 0, got {self.retry_failed!r}")
+        if not (isinstance(self.retry_weak, (int, float, np.floating)) and not isinstance(self.retry_weak, bool)
+                and 0.0 <= self.retry_weak < 1.0):
+            raise ValueError(f"EvaluationConfig.retry_weak must be a number in [0, 1), got {self.retry_weak!r}")
+        if self.retry_weak and not self.retry_failed:
+            raise ValueError("EvaluationConfig.retry_weak learns weak options again as a retry: it needs "
+                             f"retry_failed >= 1 (got retry_failed={self.retry_failed})")
         for f in ("eval_envs", "eval_steps", "embed_dim", "duration", "seeds"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
@@ -367,6 +383,19 @@ class CausalResult:
     passed: jax.Array
     confirmed: jax.Array
     eps_causal: jax.Array
+
+
+def weak_options(causal: CausalResult, ratio: float) -> np.ndarray:
+    """Indices (int64[W], ascending) of the options that passed Eq. (8) but
+    whose margin ``learned - random`` is below ``ratio`` times the median
+    margin of the options that passed: heads of one set that learned far
+    less than their siblings. Empty for ``ratio`` 0 or fewer than two
+    passing options (a lone head has no siblings to be measured against)."""
+    passed = np.asarray(causal.passed)
+    diff = np.asarray(causal.diff, np.float64)
+    if ratio <= 0 or passed.sum() < 2:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(passed & (diff < ratio * np.median(diff[passed])))
 
 
 def causal_test(learned: Any, random: Any, eps_causal: Any) -> CausalResult:
@@ -497,7 +526,9 @@ class EvaluationResult:
       E[g | pi_k]) and ``passed`` (options that passed); the last one tried
       is the one returned unless an earlier one passed more options. With
       ``retry_failed``, one more entry per retry: ``retried`` (the option
-      indices learned again), ``train_frames``, ``learned``, ``passed``.
+      indices learned again), ``train_frames``, ``learned``, ``passed``,
+      and with weak options (``retry_weak``) ``weak`` (their indices) and
+      ``kept`` (the indices whose retry replaced them, failed ones included).
     seed_scores: static, PPO with ``EvaluationConfig.seeds`` > 1: each run's
       selection score (mean reward per env step over the K heads); ``()``
       for a single run.
@@ -832,26 +863,35 @@ def learn_option_set(
     if not (np.isfinite(np.asarray(r_learned)).all()):
         raise FloatingPointError(f"option set {config.name!r}: non-finite intrinsic return")
     failed = np.flatnonzero(~np.asarray(causal.passed))
-    if config.retry_failed and failed.size:
+    weak = weak_options(causal, config.retry_weak) if config.retry_failed else np.zeros(0, np.int64)
+    redo = np.union1d(failed, weak)
+    if config.retry_failed and redo.size:
         again = learn_option_set(
-            jax.random.fold_in(key, 1), env, env_params, hierarchy, source, target, hypotheses.take(failed),
-            dataclasses.replace(config.scaled(failed.size / hypotheses.num), retry_failed=config.retry_failed - 1))
-        put = lambda a, b: jnp.asarray(a).at[failed].set(jnp.asarray(b, jnp.asarray(a).dtype))
+            jax.random.fold_in(key, 1), env, env_params, hierarchy, source, target, hypotheses.take(redo),
+            dataclasses.replace(config.scaled(redo.size / hypotheses.num), retry_failed=config.retry_failed - 1,
+                                retry_weak=0.0))
+        # A failed head takes its retry; a weak one (it passed) only a retry that measures higher.
+        diff_again = np.asarray(again.causal.diff)
+        take = np.asarray([i in failed or diff_again[j] > float(causal.diff[i]) for j, i in enumerate(redo)])
+        sel, into = np.flatnonzero(take), redo[take]
+        put = lambda a, b: jnp.asarray(a).at[into].set(jnp.asarray(b, jnp.asarray(a).dtype)[sel])
         params = jax.tree.map(put, params, again.trained.params)
         r_learned, r_random = put(r_learned, again.causal.learned), put(r_random, again.causal.random)
         h_learned, h_random = put(h_learned, again.hit_learned), put(h_random, again.hit_random)
         x_learned, n_learned = put(x_learned, again.extrinsic_learned), put(n_learned, again.steps_learned)
         causal = causal_test(r_learned, r_random, _threshold(config))
         train_frames, eval_frames = train_frames + again.train_frames, eval_frames + again.eval_frames
-        ladder.append((("retried", tuple(int(i) for i in failed)), ("train_frames", again.train_frames),
+        ladder.append((("retried", tuple(int(i) for i in redo)), ("train_frames", again.train_frames),
                        ("learned", tuple(np.asarray(again.causal.learned).round(4).tolist())),
-                       ("passed", int(np.asarray(again.causal.passed).sum()))))
+                       ("passed", int(np.asarray(again.causal.passed).sum())),
+                       *((("weak", tuple(int(i) for i in weak)), ("kept", tuple(int(i) for i in into)))
+                         if weak.size else ())))
 
     trained = hier.option_set(
         source, target, hypotheses, net, params, oenv.num_actions,
         duration=config.duration, interrupt=config.interrupt,
         pos_scale=config.option_env.pos_scale, vel_scale=config.option_env.vel_scale,
-        rel_scale=config.option_env.rel_scale,
+        rel_scale=config.option_env.rel_scale, observe_below=config.option_env.observe_below,
         name=config.name,
     )
     confirmed = hier.subset(trained, np.asarray(causal.passed))

@@ -202,6 +202,49 @@ def test_retry_failed_relearns_exactly_the_failed_heads(pusher, tiny_result):
         dataclasses.replace(TINY, retry_failed=-1)
 
 
+def test_weak_options_are_passing_heads_far_below_their_siblings():
+    res = ev.causal_test([0.25, 0.03, 0.23, 0.01, 0.12], [0.0] * 5, 0.02)  # head 3 fails Eq. 8
+    assert res.passed.tolist() == [True, True, True, False, True]
+    # median margin of the passing heads: 0.175; half of it 0.0875
+    assert ev.weak_options(res, 0.5).tolist() == [1]
+    assert ev.weak_options(res, 0.9).tolist() == [1, 4]
+    assert ev.weak_options(res, 0.0).size == 0
+    lone = ev.causal_test([0.5, 0.0], [0.0, 0.0], 0.02)
+    assert ev.weak_options(lone, 0.9).size == 0  # one passing head: no siblings
+
+
+def test_retry_weak_learns_weak_heads_again_and_keeps_a_retry_only_where_it_measures_higher(pusher):
+    env, params = pusher
+    # Every head passes (no Eq. 8): only the weak rule acts. 96 steps: a third of them is one PPO rollout.
+    base_cfg = dataclasses.replace(TINY, causal_test=False, ppo=dataclasses.replace(TINY.ppo, total_timesteps=96))
+    args = (env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0))
+    base = ev.learn_option_set(jax.random.key(0), *args, GRIPPER, base_cfg)
+    weak = ev.weak_options(base.causal, 0.99)
+    assert weak.size and weak.size < 3  # below 0.99 x the median: at least the lowest, never the highest
+    res = ev.learn_option_set(jax.random.key(0), *args, GRIPPER,
+                              dataclasses.replace(base_cfg, retry_failed=1, retry_weak=0.99))
+    alone = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 1), *args, GRIPPER.take(weak),
+                                base_cfg.scaled(weak.size / 3))
+    better = np.asarray(alone.causal.diff) > np.asarray(base.causal.diff)[weak]
+    for a, b, c in zip(jax.tree.leaves(res.trained.params), jax.tree.leaves(base.trained.params),
+                       jax.tree.leaves(alone.trained.params)):
+        a, b, c = np.asarray(a), np.asarray(b), np.asarray(c)
+        np.testing.assert_array_equal(np.delete(a, weak, 0), np.delete(b, weak, 0))
+        for j, i in enumerate(weak):
+            np.testing.assert_array_equal(a[i], c[j] if better[j] else b[i])
+    want = np.where(better, np.asarray(alone.causal.diff), np.asarray(base.causal.diff)[weak])
+    np.testing.assert_allclose(np.asarray(res.causal.diff)[weak], want, rtol=1e-6)
+    assert res.frames == base.frames + alone.frames  # the retry is charged whether or not it is kept
+    entry = dict(res.ladder[-1])
+    assert entry["retried"] == entry["weak"] == tuple(int(i) for i in weak)
+    assert entry["kept"] == tuple(int(i) for i in weak[better])
+    with pytest.raises(ValueError, match="needs retry_failed"):
+        dataclasses.replace(TINY, retry_weak=0.5)
+    for bad in (-0.1, 1.0, True):
+        with pytest.raises(ValueError, match="retry_weak"):
+            dataclasses.replace(TINY, retry_failed=1, retry_weak=bad)
+
+
 def test_subset_keeps_heads_and_adds_to_hierarchy(tiny_result):
     trained = tiny_result.trained
     sub = H.subset(trained, np.array([False, True, True]))
