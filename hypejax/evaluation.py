@@ -187,16 +187,19 @@ class EvaluationConfig:
       causal_test: False confirms every option with a finite measurement,
         skipping Eq. (8) (an ablation of the test; also how the loop's tests
         force a level to be added).
-      retry_failed: times the hypotheses whose options fail Eq. (8) are
-        learned again, alone, from a fresh start with the same budget per
-        option (``scaled(failed / K)``); their heads and measurements replace
-        the failed ones. A head can fail because it never met its first
-        interaction in its share of the budget (one push direction of the
-        pusher's block in ~1 run of 10), not because its hypothesis is wrong.
+      retry_failed: rounds in which the hypotheses whose options fail Eq.
+        (8) are learned again, alone, from a fresh start (round r: key
+        ``fold_in(key, r)``) with the same budget per option
+        (``scaled(failed / K)``); their heads and measurements replace the
+        failed ones; the rounds end once nothing fails (nor is weak). A
+        head can fail because it never met its first interaction in its
+        share of the budget (one push direction of the pusher's block in ~1
+        run of 10), not because its hypothesis is wrong.
       retry_weak: with ``retry_failed``, the options that passed Eq. (8)
         with a margin below ``retry_weak`` times the median margin of those
-        that passed (:func:`weak_options`) are learned again alone, with the
-        failed ones; a weak option keeps its retry only where the retry
+        that passed (:func:`weak_options`, on the set as merged so far) are
+        learned again alone in each round, with the failed ones; a weak
+        option keeps its retry only where the retry
         measures a higher margin. One push head of the pusher's block can
         end a fraction of its siblings' rate (0.02-0.07 pushes a step
         against ~0.23) while still passing Eq. (8): it was unlucky in its
@@ -862,14 +865,17 @@ def learn_option_set(
         _, net, params, metrics, r_learned, h_learned, x_learned, n_learned, causal = best
     if not (np.isfinite(np.asarray(r_learned)).all()):
         raise FloatingPointError(f"option set {config.name!r}: non-finite intrinsic return")
-    failed = np.flatnonzero(~np.asarray(causal.passed))
-    weak = weak_options(causal, config.retry_weak) if config.retry_failed else np.zeros(0, np.int64)
-    redo = np.union1d(failed, weak)
-    if config.retry_failed and redo.size:
+    # Rounds of retries: each learns the failed and the weak options again,
+    # alone, on a fresh key; a weak one is measured against the set as merged so far.
+    for r in range(1, config.retry_failed + 1):
+        failed = np.flatnonzero(~np.asarray(causal.passed))
+        weak = weak_options(causal, config.retry_weak)
+        redo = np.union1d(failed, weak)
+        if not redo.size:
+            break
         again = learn_option_set(
-            jax.random.fold_in(key, 1), env, env_params, hierarchy, source, target, hypotheses.take(redo),
-            dataclasses.replace(config.scaled(redo.size / hypotheses.num), retry_failed=config.retry_failed - 1,
-                                retry_weak=0.0))
+            jax.random.fold_in(key, r), env, env_params, hierarchy, source, target, hypotheses.take(redo),
+            dataclasses.replace(config.scaled(redo.size / hypotheses.num), retry_failed=0, retry_weak=0.0))
         # A failed head takes its retry; a weak one (it passed) only a retry that measures higher.
         diff_again = np.asarray(again.causal.diff)
         take = np.asarray([i in failed or diff_again[j] > float(causal.diff[i]) for j, i in enumerate(redo)])

@@ -198,6 +198,21 @@ def test_retry_failed_relearns_exactly_the_failed_heads(pusher, tiny_result):
     np.testing.assert_array_equal(np.asarray(res.causal.passed)[ok], np.asarray(tiny_result.causal.passed)[ok])
     assert res.frames == tiny_result.frames + alone.frames
     assert dict(res.ladder[-1])["retried"] == tuple(int(i) for i in failed)
+    # A second round retries what still fails after the first, on the round's own key
+    # (96 steps: a third of them is one PPO rollout).
+    t96 = dataclasses.replace(TINY, ppo=dataclasses.replace(TINY.ppo, total_timesteps=96))
+    args = (env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0), GRIPPER)
+    res1 = ev.learn_option_set(jax.random.key(0), *args, dataclasses.replace(t96, retry_failed=1))
+    res2 = ev.learn_option_set(jax.random.key(0), *args, dataclasses.replace(t96, retry_failed=2))
+    still = np.flatnonzero(~np.asarray(res1.causal.passed))
+    if still.size:
+        alone2 = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 2), *args[:-1], GRIPPER.take(still),
+                                     t96.scaled(still.size / 3))
+        assert len(res2.ladder) == 2 and dict(res2.ladder[1])["retried"] == tuple(int(i) for i in still)
+        assert res2.frames == res1.frames + alone2.frames
+        np.testing.assert_array_equal(np.asarray(res2.causal.learned)[still], np.asarray(alone2.causal.learned))
+    else:  # nothing left to retry: the second round does not run
+        assert len(res2.ladder) == len(res1.ladder) <= 1 and res2.frames == res1.frames
     with pytest.raises(ValueError, match="retry_failed"):
         dataclasses.replace(TINY, retry_failed=-1)
 
