@@ -186,7 +186,8 @@ class OptionEnv(Environment):
             raise ValueError(f"no hypotheses to learn: {params.hypotheses.reason}")
         if params.target.abstract:
             raise ValueError("the target object must be located, not 'action'")
-        if config.observe_below and not (params.hierarchy.depth and not params.hierarchy.levels[-1].source.abstract):
+        below = params.hierarchy.levels[-1].source if params.hierarchy.depth else None
+        if config.observe_below and (below is None or below.abstract):
             raise ValueError("observe_below needs a level below whose source is a located object; "
                              + ("the hierarchy is empty" if not params.hierarchy.depth else
                                 "its top level's source is the abstract action object"))
@@ -226,7 +227,8 @@ class OptionEnv(Environment):
 
     @property
     def obs_size(self) -> int:
-        return self.num_options + 2 * (NUM_FEATURES + (len(BELOW_FEATURE_NAMES) if self.config.observe_below else 0))
+        rows = NUM_FEATURES + (len(BELOW_FEATURE_NAMES) if self.config.observe_below else 0)
+        return self.num_options + 2 * rows
 
     def state_space(self, params: Any) -> Box:
         return Box(-jnp.inf, jnp.inf, (self.obs_size,), jnp.float32)

@@ -147,9 +147,9 @@ PUSHER_BLOCK_OPTIONS = EvaluationConfig(
                                rel_scale=10.0),
     eps_causal=0.02, eval_envs=16, eval_steps=300, embed_dim=256, name="block",
     # A head that passes Eq. (8) at under half its siblings' median margin
-    # (0.02-0.07 pushes a step against ~0.23) is learned again alone: over
-    # such a set the reward level stayed at 0.8-0.87. One retry lifted such
-    # a head in about half the cases: two rounds.
+    # is learned again alone, like a failed one: over a set with such a head
+    # the reward level stayed below 0.9 (RESULTS.md). One retry can fail to
+    # lift it, hence two rounds.
     network="mlp", mlp_hidden=(128, 128), retry_failed=2, retry_weak=0.5,
 )
 # The reward option (Sec. IV.A): over the block options, rewarded when the

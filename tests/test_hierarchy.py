@@ -459,7 +459,8 @@ def test_a_level_that_observes_below_sees_the_gripper_alike_in_its_option_env_an
                         prev_src=obs[2:4], prev_tar=obs[4:6])
         x = oenv.state_obs(st, op)
         assert x.shape == (oenv.obs_size,)
-        np.testing.assert_allclose(x[-4:], np.r_[np.asarray(obs[0:2]) / 84.0, (np.asarray(obs[0:2]) - np.asarray(obs[2:4])) / 10.0], rtol=1e-6)
+        grip, block = np.asarray(obs[0:2]), np.asarray(obs[2:4])
+        np.testing.assert_allclose(x[-4:], np.r_[grip / 84.0, (grip - block) / 10.0], rtol=1e-6)
         ran = BelowPolicy().apply({}, x)[0]
         np.testing.assert_allclose(top.logits(jnp.int32(0), obs[2:4], obs[4:6], obs[2:4], obs[4:6], obs[0:2]), ran)
         hs = init_hstate(h3, obs)
