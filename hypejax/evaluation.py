@@ -199,11 +199,10 @@ class EvaluationConfig:
         with a margin below ``retry_weak`` times the median margin of those
         that passed (:func:`weak_options`, on the set as merged so far) are
         learned again alone in each round, with the failed ones; a weak
-        option keeps its retry only where the retry
-        measures a higher margin. One push head of the pusher's block can
-        end a fraction of its siblings' rate (0.02-0.07 pushes a step
-        against ~0.23) while still passing Eq. (8): it was unlucky in its
-        share of the budget, as a failed one is. 0: off.
+        option keeps its retry only where the retry measures a higher
+        margin. A head can pass Eq. (8) at a fraction of its siblings' rate
+        (the pusher's push heads, RESULTS.md): unlucky in its share of the
+        budget, as a failed one is. 0: off.
       eval_envs: environments run in parallel to measure the options.
       eval_steps: env steps per environment (the same for the random policy).
       eval_greedy: measure the learned option with argmax actions instead of
