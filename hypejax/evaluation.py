@@ -78,6 +78,7 @@ __all__ = [
     "controlled_inputs",
     "causal_test",
     "weak_options",
+    "purity",
     "learn_option_set",
     "measure_options",
     "LEARNERS",
@@ -400,6 +401,23 @@ def weak_options(causal: CausalResult, ratio: float) -> np.ndarray:
     return np.flatnonzero(passed & (diff < ratio * np.median(diff[passed])))
 
 
+def purity(cross: Any) -> np.ndarray:
+    """Share of the hypothesised effects an option causes that are its own:
+    ``cross[k, k] / sum_j cross[k, j]`` (float64[K]) for the ``cross`` matrix
+    of :func:`measure_options`; 1 for an option that causes none (nothing of
+    another's), NaN for a row not measured (a head learned again by
+    ``retry_failed``: its retry's test knows only the retried hypotheses).
+    Eq. (8) does not look at it: a head can pass while causing a sibling's
+    effect, e.g. pushing the block back the way it came, a good share of
+    the time."""
+    cross = np.asarray(cross, np.float64)
+    if cross.ndim != 2 or cross.shape[0] != cross.shape[1]:
+        raise ValueError(f"cross must have shape [K, K], got {cross.shape}")
+    total = cross.sum(axis=1)
+    own = np.diag(cross) / np.where(total > 0, total, 1.0)
+    return np.where(np.isnan(total), np.nan, np.where(total > 0, own, 1.0))
+
+
 def causal_test(learned: Any, random: Any, eps_causal: Any) -> CausalResult:
     """Eq. (8): option k is confirmed when E[g|pi_k] - E[g|random] >= eps_causal.
 
@@ -517,6 +535,10 @@ class EvaluationResult:
     extrinsic_learned, steps_learned: float32[K], the base env's reward summed
       over the causal test's steps under pi_k with option k active, and their
       number (the loop's stop rule can read them: no extra frames).
+    hit_cross: float32[K, K], the causal test's ``cross`` matrix under the
+      learned policy (:func:`measure_options`): ``hit_cross[k, j]`` the
+      fraction of k's steps with B_j; its rows' :func:`purity` is in
+      :meth:`summary`.
     frames: static int, every env frame used: training + evaluation.
     train_frames, eval_frames: static ints, the two parts of ``frames``.
     wall_time: static float, seconds.
@@ -545,6 +567,7 @@ class EvaluationResult:
     metrics: dict
     extrinsic_learned: Any = None
     steps_learned: Any = None
+    hit_cross: Any = None
     frames: int = struct.field(pytree_node=False, default=0)
     train_frames: int = struct.field(pytree_node=False, default=0)
     eval_frames: int = struct.field(pytree_node=False, default=0)
@@ -566,6 +589,8 @@ class EvaluationResult:
             "passed": np.asarray(self.causal.passed).tolist(),
             "hit_learned": np.asarray(self.hit_learned).round(4).tolist(),
             "hit_random": np.asarray(self.hit_random).round(4).tolist(),
+            "purity": ([] if self.hit_cross is None else
+                       [None if np.isnan(p) else p for p in purity(self.hit_cross).round(4).tolist()]),
             "frames": self.frames,
             "train_frames": self.train_frames,
             "eval_frames": self.eval_frames,
@@ -580,7 +605,7 @@ def _empty_result(name: str, reason: str) -> EvaluationResult:
     return EvaluationResult(
         option_set=None, trained=None,
         causal=causal_test(z, z, 0.0), hit_learned=z, hit_random=z, metrics={},
-        extrinsic_learned=z, steps_learned=z,
+        extrinsic_learned=z, steps_learned=z, hit_cross=jnp.zeros((0, 0), jnp.float32),
         frames=0, train_frames=0, eval_frames=0, wall_time=0.0, reason=reason, name=name,
     )
 
@@ -597,6 +622,7 @@ def measure_options(
     greedy: bool = False,
     use_random: Any = None,
     return_extrinsic: bool = False,
+    return_cross: bool = False,
 ) -> tuple[jax.Array, ...]:
     """Mean intrinsic reward per step and hit rate of each option k.
 
@@ -619,6 +645,9 @@ def measure_options(
     With ``return_extrinsic`` also ``extrinsic float32[K]``, the base env's
     reward summed over the steps where k was active, and ``steps
     float32[K]``, their number (the same rollouts: no extra env steps).
+    With ``return_cross`` also ``cross float32[K, K]``: ``cross[k, j]`` the
+    fraction of k's env steps with B_j = 1, the effect of every hypothesis
+    while k was active (its diagonal is ``hit``; see :func:`purity`).
     Uses ``num_envs * num_steps`` steps of the option MDP, each
     ``oenv.config.hold`` env steps or fewer; the means are per env step.
     """
@@ -650,17 +679,23 @@ def measure_options(
             hit = info["hit_count"][info["option"]]
             ext = onehot * info["extrinsic_reward"]
             n = onehot * info["env_steps"].astype(jnp.float32)
-            return (obs, state, seg), (onehot * r, onehot * hit, n, ext)
+            out = (onehot * r, onehot * hit, n, ext)
+            if return_cross:
+                out += (onehot[:, None] * info["hit_count"][None, :],)
+            return (obs, state, seg), out
 
         _, out = jax.lax.scan(body, (obs, state, jnp.int32(-1)), jax.random.split(k_run, num_steps))
         return jax.tree.map(lambda x: x.sum(axis=0), out)
 
-    r, h, n, ext = jax.vmap(one)(jax.random.split(key, num_envs), jnp.arange(num_envs, dtype=jnp.int32))
+    r, h, n, ext, *cross = jax.vmap(one)(jax.random.split(key, num_envs), jnp.arange(num_envs, dtype=jnp.int32))
     steps = n.sum(axis=0)
     n = jnp.maximum(steps, 1.0)
+    out = (r.sum(axis=0) / n, h.sum(axis=0) / n)
     if return_extrinsic:
-        return r.sum(axis=0) / n, h.sum(axis=0) / n, ext.sum(axis=0), steps
-    return r.sum(axis=0) / n, h.sum(axis=0) / n
+        out += (ext.sum(axis=0), steps)
+    if return_cross:
+        out += (cross[0].sum(axis=0) / n[:, None],)
+    return out
 
 
 # ------------------------------------------------------------------ learning
@@ -717,7 +752,7 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
     def measure(key, oparams, params, use_random):
         return measure_options(
             key, oenv, oparams, net, params, config.eval_envs, config.eval_steps, greedy, use_random,
-            return_extrinsic=True,
+            return_extrinsic=True, return_cross=True,
         )
 
     progs["measure"] = jax.jit(measure)
@@ -823,8 +858,9 @@ def learn_option_set(
         else:
             params, metrics, train_frames, eval_frames, seed_scores, seed_kept = _best_of_seeds(
                 progs, net, k_train, oparams, init_params, zeros, config)
-        r_learned, h_learned, x_learned, n_learned = progs["measure"](k_eval, oparams, params, jnp.bool_(False))
-        r_random, h_random, _, n_random = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
+        r_learned, h_learned, x_learned, n_learned, c_learned = progs["measure"](
+            k_eval, oparams, params, jnp.bool_(False))
+        r_random, h_random, _, n_random, _ = progs["measure"](k_rand, oparams, params, jnp.bool_(True))
         causal = causal_test(r_learned, r_random, _threshold(config))
         eval_frames += _steps(n_learned) + _steps(n_random)
     else:
@@ -845,10 +881,10 @@ def learn_option_set(
                 p_i, m_i, f_i = _train_brax_heads(oenv, k_i, oparams, hypotheses.num, inputs, rung.hidden, config)
             else:
                 p_i, m_i, f_i = _train_es_heads(progs, k_i, oparams, hypotheses.num, config)
-            r_l, h_l, x_l, n_l = progs["measure"](k_eval, oparams, p_i, jnp.bool_(False))
+            r_l, h_l, x_l, n_l, c_l = progs["measure"](k_eval, oparams, p_i, jnp.bool_(False))
             if r_random is None:
                 # The random policy ignores the head: measured once for all rungs.
-                r_random, h_random, _, n_random = progs["measure"](k_rand, oparams, p_i, jnp.bool_(True))
+                r_random, h_random, _, n_random, _ = progs["measure"](k_rand, oparams, p_i, jnp.bool_(True))
                 eval_frames += _steps(n_random)
             eval_frames += _steps(n_l)
             f_i = int(f_i) * hold
@@ -858,10 +894,10 @@ def learn_option_set(
             ladder.append((("inputs", inputs), ("hidden", rung.hidden), ("train_frames", f_i),
                            ("learned", tuple(np.asarray(r_l).round(4).tolist())), ("passed", n_pass)))
             if best is None or n_pass > best[0]:
-                best = (n_pass, progs["net"], p_i, m_i, r_l, h_l, x_l, n_l, c_i)
+                best = (n_pass, progs["net"], p_i, m_i, r_l, h_l, x_l, n_l, c_l, c_i)
             if n_pass == hypotheses.num:
                 break
-        _, net, params, metrics, r_learned, h_learned, x_learned, n_learned, causal = best
+        _, net, params, metrics, r_learned, h_learned, x_learned, n_learned, c_learned, causal = best
     if not (np.isfinite(np.asarray(r_learned)).all()):
         raise FloatingPointError(f"option set {config.name!r}: non-finite intrinsic return")
     # Rounds of retries: each learns the failed and the weak options again,
@@ -884,6 +920,8 @@ def learn_option_set(
         r_learned, r_random = put(r_learned, again.causal.learned), put(r_random, again.causal.random)
         h_learned, h_random = put(h_learned, again.hit_learned), put(h_random, again.hit_random)
         x_learned, n_learned = put(x_learned, again.extrinsic_learned), put(n_learned, again.steps_learned)
+        # The retry's test saw only the retried hypotheses, not their siblings' effects.
+        c_learned = put(c_learned, jnp.full((redo.size, hypotheses.num), jnp.nan))
         causal = causal_test(r_learned, r_random, _threshold(config))
         train_frames, eval_frames = train_frames + again.train_frames, eval_frames + again.eval_frames
         ladder.append((("retried", tuple(int(i) for i in redo)), ("train_frames", again.train_frames),
@@ -908,7 +946,7 @@ def learn_option_set(
     return EvaluationResult(
         option_set=confirmed, trained=trained, causal=causal,
         hit_learned=h_learned, hit_random=h_random, metrics=metrics,
-        extrinsic_learned=x_learned, steps_learned=n_learned,
+        extrinsic_learned=x_learned, steps_learned=n_learned, hit_cross=c_learned,
         frames=int(train_frames + eval_frames), train_frames=int(train_frames),
         eval_frames=int(eval_frames), wall_time=time.perf_counter() - t0,
         reason=reason, name=config.name, ladder=tuple(ladder),
@@ -933,7 +971,7 @@ def _best_of_seeds(progs: dict, net: Any, key: jax.Array, oparams: Any, init_par
         inits = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), init_params)
     out = progs["train_seeds"](k_train, oparams, inits)
     check_finite(out, f"option set {config.name!r} (PPO, {n} seeds)")
-    r_sel, _, _, n_sel = progs["measure_seeds"](k_sel, oparams, out.params, jnp.bool_(False))
+    r_sel, _, _, n_sel, _ = progs["measure_seeds"](k_sel, oparams, out.params, jnp.bool_(False))
     scores = np.asarray(r_sel, np.float64).mean(axis=1)
     best = int(np.argmax(scores))
     pick = lambda x: x[best]

@@ -533,7 +533,8 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     out.log("evaluation", source=cand.source, **target, level=level, frames=frames,
             learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
             diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(), confirmed=confirmed,
-            **({} if reward else {"policy_classes": [dict(r) for r in res.ladder]}),
+            **({} if reward else {"policy_classes": [dict(r) for r in res.ladder],
+                                  "purity": res.summary()["purity"]}),
             **({"seed_scores": _rounded(res.seed_scores, 5), "seed_kept": res.seed_kept} if res.seed_scores else {}),
             wall_s=round(time.perf_counter() - t0, 2))
     near = f" (near {cand.partner})" if reward else ""

@@ -260,6 +260,58 @@ def test_retry_weak_learns_weak_heads_again_and_keeps_a_retry_only_where_it_meas
             dataclasses.replace(TINY, retry_failed=1, retry_weak=bad)
 
 
+def test_purity_is_the_share_of_an_options_effects_that_are_its_own():
+    cross = np.array([[0.30, 0.00, 0.10],   # 3/4 of head 0's effects are its own
+                      [0.05, 0.15, 0.00],
+                      [0.00, 0.00, 0.00],   # causes nothing: nothing of another's either
+                      ])
+    np.testing.assert_allclose(ev.purity(cross), [0.75, 0.75, 1.0])
+    assert np.isnan(ev.purity(np.array([[np.nan, np.nan], [0.1, 0.1]]))[0])  # a row not measured
+    with pytest.raises(ValueError, match="shape"):
+        ev.purity(np.zeros((2, 3)))
+
+
+def test_measure_cross_holds_every_hypothesis_effect_under_each_option(pusher):
+    """cross[k, j]: B_j's rate while k is active; its diagonal is hit. Under
+    the random policy (it ignores k) every row estimates the same rates."""
+    env, params = pusher
+    hyps = make_hypotheses([[0, 0], [-3, 0], [3, 0], [0, -3], [0, 3]], 0.5)
+    op = oe.OptionEnvParams(base=params, hierarchy=H.hierarchy(5), source=pe.primitive_actions(),
+                           target=pe.state_slice(0), hypotheses=hyps)
+    oenv = oe.OptionEnv(env, op, oe.OptionEnvConfig(switch_every=50, use_changepoint=False))
+    r, hit, cross = jax.jit(lambda k: ev.measure_options(k, oenv, op, None, None, 10, 200, return_cross=True))(
+        jax.random.key(2))
+    cross = np.asarray(cross)
+    assert cross.shape == (5, 5)
+    np.testing.assert_allclose(np.diag(cross), np.asarray(hit), rtol=1e-6)
+    # Each step's displacement matches at most one of these disjoint hypotheses, so a row sums to <= 1;
+    # a random action moves the gripper one of four ways (or not, or into a wall).
+    assert np.all(cross.sum(axis=1) <= 1.0 + 1e-6)
+    np.testing.assert_allclose(cross[:, 1:], 0.2, atol=0.06)
+    r2, hit2 = ev.measure_options(jax.random.key(2), oenv, op, None, None, 10, 200)
+    np.testing.assert_array_equal(np.asarray(r2), np.asarray(r))  # the extra output changes nothing else
+
+
+def test_evaluation_reports_each_heads_purity_and_none_for_a_retried_one(pusher, tiny_result):
+    """The causal test's cross matrix under the learned policy, its purity in
+    the summary; a head learned again by retry_failed has no row (its retry
+    measured only the retried hypotheses)."""
+    env, params = pusher
+    res = tiny_result
+    cross = np.asarray(res.hit_cross)
+    assert cross.shape == (3, 3)
+    np.testing.assert_allclose(np.diag(cross), np.asarray(res.hit_learned), rtol=1e-6)
+    assert res.summary()["purity"] == ev.purity(cross).round(4).tolist()
+    failed = np.flatnonzero(~np.asarray(res.causal.passed))
+    assert failed.size
+    again = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
+                                pe.state_slice(0), GRIPPER, dataclasses.replace(TINY, retry_failed=1))
+    ok = np.setdiff1d(np.arange(3), failed)
+    np.testing.assert_array_equal(np.asarray(again.hit_cross)[ok], cross[ok])
+    pur = again.summary()["purity"]
+    assert all(pur[i] is None for i in failed) and [pur[i] for i in ok] == ev.purity(cross)[ok].round(4).tolist()
+
+
 def test_subset_keeps_heads_and_adds_to_hierarchy(tiny_result):
     trained = tiny_result.trained
     sub = H.subset(trained, np.array([False, True, True]))
