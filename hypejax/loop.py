@@ -403,10 +403,14 @@ def run(
                 env_overrides=[[k, v] for k, v in config.env_overrides], perception=config.perception)
     rd = runs.RunDir(run_dir, meta, verbose, progress_fn)
     state = _resume(rd) if resume else None
+    here = runs.platform_info()
     if state is None:
         rd.clear()
         state = LoopState(hierarchy=hi.hierarchy(env.num_actions))
-        rd.emit(0, [("start", {"config_hash": meta["config_hash"], "env": meta["env"], "perception": config.perception})])
+        rd.emit(0, [("start", {"config_hash": meta["config_hash"], "env": meta["env"], "perception": config.perception,
+                               "platform": here})])
+    else:
+        _note_platform(rd, state, here)
     now = [state]
     # Long stages report per generation / update; a line every few seconds.
     sink = progress.Throttle(lambda text: rd.say(now[0].stage, text, now[0].frames), every_s=progress_every_s)
@@ -468,6 +472,20 @@ def _resume(rd: runs.RunDir) -> LoopState | None:
         chunks.append(d["new_data"])
     rd.say(state.stage, f"resumed after stage {name} ({state.frames} frames so far)", state.frames)
     return dataclasses.replace(state, data=tuple(chunks))
+
+
+def _note_platform(rd: runs.RunDir, state: LoopState, here: dict) -> None:
+    """A run resumed on another platform than the one it started on is told
+    so, and the change is logged: from here on it can differ from the same
+    run uninterrupted (:func:`hypejax.runs.platform_info`)."""
+    started = next((r.get("platform") for r in rd.log if r.get("event") == "start"), None)
+    if started is None or started == here:
+        return
+    changed = {k: [started.get(k), v] for k, v in here.items() if started.get(k) != v}
+    rd.emit(state.stage, [("platform_changed", {"changed": changed}),
+                          (None, "resumed on another platform than the run started on ("
+                           + "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
+                           + "): from here on the run can differ from an uninterrupted one")], state.frames)
 
 
 def _checked_state(tree: Any, path: Path) -> LoopState:

@@ -27,10 +27,46 @@ import numpy as np
 
 from hypejax import checkpoint
 
-__all__ = ["RunDir", "LOG_NAME", "to_json", "read_log", "write_tensorboard"]
+__all__ = ["RunDir", "LOG_NAME", "to_json", "read_log", "write_tensorboard", "platform_info"]
 
 LOG_NAME = "metrics.jsonl"
 RUN_KEYS = ("config_hash", "env", "key")
+
+
+# The widest vector instruction set a CPU offers, by its /proc/cpuinfo flag.
+_ISAS = (("AVX512", "avx512f"), ("AVX2", "avx2"), ("AVX", "avx"), ("SSE4_2", "sse4_2"))
+
+
+def platform_info(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
+    """What a run's floating-point results depend on besides its code, config
+    and key: ``jax``/``jaxlib``/``numpy`` versions, the ``backend`` and its
+    ``devices`` count, ``xla_flags`` (the ``XLA_FLAGS`` environment
+    variable), the ``cpu`` model and ``cpu_isa``, its widest vector
+    instruction set (``"AVX512"``, ``"AVX2"``, ...; None where ``cpuinfo``
+    cannot be read, e.g. off Linux). XLA compiles for the CPU it runs on, so
+    the same run can round differently, and so decide differently, on
+    another CPU (RESULTS.md: ``--xla_cpu_max_isa`` changes a pusher run)."""
+    import platform
+
+    import jaxlib
+
+    cpu, isa = platform.processor() or platform.machine(), None
+    try:
+        lines = Path(cpuinfo).read_text().splitlines()
+    except OSError:
+        lines = []
+    field = {}
+    for line in lines:
+        name, _, value = line.partition(":")
+        field.setdefault(name.strip(), value.strip())
+    if field.get("model name"):
+        cpu = field["model name"]
+    if "flags" in field:
+        flags = set(field["flags"].split())
+        isa = next((n for n, f in _ISAS if f in flags), None)
+    return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__,
+            "backend": jax.default_backend(), "devices": jax.device_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "cpu": cpu, "cpu_isa": isa}
 
 
 def to_json(o: Any) -> Any:

@@ -865,3 +865,49 @@ def test_retry_holds_is_validated():
     for bad in ((0.5,), [3.0], ("3",), (float("nan"),)):
         with pytest.raises(ValueError, match="retry_holds"):
             loop.HyPEConfig(retry_holds=bad)
+
+
+def test_platform_info_names_the_cpu_its_widest_vector_isa_and_the_xla_flags(tmp_path, monkeypatch):
+    from hypejax import runs
+
+    info = tmp_path / "cpuinfo"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2")
+    for flags, isa in (("fpu sse4_2 avx avx2 avx512f fma", "AVX512"), ("fpu sse4_2 avx avx2 fma", "AVX2"),
+                       ("fpu sse4_2", "SSE4_2"), ("fpu", None)):
+        info.write_text(f"processor\t: 0\nmodel name\t: Test CPU @ 1 GHz\nflags\t\t: {flags}\n\n"
+                        f"processor\t: 1\nmodel name\t: Test CPU @ 1 GHz\nflags\t\t: {flags}\n")
+        p = runs.platform_info(info)
+        assert (p["cpu"], p["cpu_isa"], p["xla_flags"]) == ("Test CPU @ 1 GHz", isa, "--xla_cpu_max_isa=AVX2")
+        assert p["jax"] == jax.__version__ and p["devices"] == jax.device_count() and p["backend"] == "cpu"
+    p = runs.platform_info(tmp_path / "missing")
+    assert p["cpu_isa"] is None and isinstance(p["cpu"], str)
+    json.dumps(p)  # it goes into the decision log as it is
+
+
+def test_a_run_logs_its_platform_and_a_resume_on_another_one_is_logged_and_told(tmp_path, short, monkeypatch):
+    """The start event carries the platform; a resume on the same platform
+    adds nothing to the log (so it stays equal to the uninterrupted run's),
+    one on another platform logs what changed and says so."""
+    from hypejax import runs
+
+    d, full = short
+    start = full.log[0]
+    assert start["event"] == "start" and start["platform"] == runs.platform_info()
+    cfg = tiny_pusher()
+    same = tmp_path / "same"
+    loop.run("Pusher", dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(3), run_dir=same, verbose=False)
+    r = loop.run("Pusher", dataclasses.replace(cfg, max_stages=2), jax.random.PRNGKey(3), run_dir=same, resume=True,
+                 verbose=False)
+    assert decisions(r.log) == decisions(full.log)
+    other = tmp_path / "other"
+    loop.run("Pusher", dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(3), run_dir=other, verbose=False)
+    real = runs.platform_info
+    monkeypatch.setattr(runs, "platform_info", lambda: dict(real(), cpu="Another CPU", cpu_isa="AVX2"))
+    lines = []
+    r = loop.run("Pusher", dataclasses.replace(cfg, max_stages=2), jax.random.PRNGKey(3), run_dir=other, resume=True,
+                 verbose=False, progress_fn=lambda i, text, frames: lines.append(text))
+    changed = [x for x in r.log if x["event"] == "platform_changed"]
+    assert len(changed) == 1 and changed[0]["changed"]["cpu"] == [start["platform"]["cpu"], "Another CPU"]
+    assert set(changed[0]["changed"]) <= {"cpu", "cpu_isa"}
+    assert any("another platform" in t for t in lines)
+    assert decisions([x for x in r.log if x["event"] != "platform_changed"]) == decisions(full.log)
