@@ -885,20 +885,15 @@ def test_platform_info_names_the_cpu_its_widest_vector_isa_and_the_xla_flags(tmp
 
 
 def test_a_run_logs_its_platform_and_a_resume_on_another_one_is_logged_and_told(tmp_path, short, monkeypatch):
-    """The start event carries the platform; a resume on the same platform
-    adds nothing to the log (so it stays equal to the uninterrupted run's),
-    one on another platform logs what changed and says so."""
+    """The start event carries the platform; a resume on another platform
+    logs what changed and says so. (A resume on the same platform adds
+    nothing: test_resume_after_first_stage_equals_uninterrupted_short.)"""
     from hypejax import runs
 
     d, full = short
     start = full.log[0]
     assert start["event"] == "start" and start["platform"] == runs.platform_info()
     cfg = tiny_pusher()
-    same = tmp_path / "same"
-    loop.run("Pusher", dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(3), run_dir=same, verbose=False)
-    r = loop.run("Pusher", dataclasses.replace(cfg, max_stages=2), jax.random.PRNGKey(3), run_dir=same, resume=True,
-                 verbose=False)
-    assert decisions(r.log) == decisions(full.log)
     other = tmp_path / "other"
     loop.run("Pusher", dataclasses.replace(cfg, max_stages=1), jax.random.PRNGKey(3), run_dir=other, verbose=False)
     real = runs.platform_info
