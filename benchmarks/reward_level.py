@@ -17,7 +17,10 @@ top level again, once per key and variant, with
   earns most on shared selection episodes kept (``EvaluationConfig.seeds``);
 * ``below``: the top level also sees the gripper, the source of the block
   options it chooses among (``OptionEnvConfig.observe_below``);
-* ``kept``: the run's own top level, not learned again.
+* ``kept``: the run's own top level, not learned again;
+* ``LABEL:PATH=VALUE[;PATH=VALUE...]``: the preset with each dotted path of
+  ``EvaluationConfig`` set to the Python literal VALUE (``presets.overlay``),
+  e.g. ``lr3e-4:ppo.lr=3e-4`` or ``wide:ppo.num_envs=64;ppo.num_steps=32``.
 
 Each is tested on ``--episodes`` episodes of 300 steps, sampled as
 ``experiments.pusher`` tests (and greedily, for comparison), on the same
@@ -29,6 +32,7 @@ each block option ran.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 
 import jax
@@ -49,6 +53,14 @@ def variant_config(name: str, choices: int, budget: int | None = None) -> ev.Eva
         base = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, total_timesteps=budget))
     if name == "preset":
         return base
+    if ":" in name:
+        changes = {}
+        for part in name.split(":", 1)[1].split(";"):
+            path, eq, value = part.partition("=")
+            if not eq:
+                raise ValueError(f"variant {name!r}: {part!r} is not PATH=VALUE")
+            changes[path.strip()] = ast.literal_eval(value.strip())
+        return presets.overlay(base, changes)
     if name == "kept":
         return None
     if name == "below":
@@ -60,7 +72,8 @@ def variant_config(name: str, choices: int, budget: int | None = None) -> ev.Eva
                                    ppo=dataclasses.replace(base.ppo, total_timesteps=choices))
     if name.startswith("best") and name[4:].isdigit() and int(name[4:]) >= 1:
         return dataclasses.replace(base, seeds=int(name[4:]))
-    raise ValueError(f"unknown variant {name!r}: preset, kept, below, greedy-below, holdD or bestN (D, N >= 1)")
+    raise ValueError(f"unknown variant {name!r}: preset, kept, below, greedy-below, holdD, bestN (D, N >= 1) "
+                     "or LABEL:PATH=VALUE[;PATH=VALUE...]")
 
 
 def main() -> None:
@@ -74,7 +87,7 @@ def main() -> None:
                     help="PPO steps per run of the preset and bestN variants (default: the preset's)")
     args = ap.parse_args()
     keys = [int(k) for k in args.keys.split(",")]
-    cfgs = {v: variant_config(v, args.choices, args.budget) for v in args.variants.split(",")}
+    cfgs = {v.split(":", 1)[0]: variant_config(v, args.choices, args.budget) for v in args.variants.split(",")}
     run = loop.load_hierarchy(args.run)
     if run.hierarchy.depth < 2:
         raise SystemExit(f"{args.run}: needs a run with a reward level above block options "

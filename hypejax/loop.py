@@ -475,15 +475,16 @@ def _resume(rd: runs.RunDir) -> LoopState | None:
 
 
 def _note_platform(rd: runs.RunDir, state: LoopState, here: dict) -> None:
-    """A run resumed on another platform than the one it started on is told
+    """A run resumed on another platform than the one it last ran on is told
     so, and the change is logged: from here on it can differ from the same
     run uninterrupted (:func:`hypejax.runs.platform_info`)."""
-    started = next((r.get("platform") for r in rd.log if r.get("event") == "start"), None)
-    if started is None or started == here:
+    recorded = [r["platform"] for r in rd.log if r.get("event") in ("start", "platform_changed") and "platform" in r]
+    last = recorded[-1] if recorded else None
+    if last is None or last == here:
         return
-    changed = {k: [started.get(k), v] for k, v in here.items() if started.get(k) != v}
-    rd.emit(state.stage, [("platform_changed", {"changed": changed}),
-                          (None, "resumed on another platform than the run started on ("
+    changed = {k: [last.get(k), v] for k, v in here.items() if last.get(k) != v}
+    rd.emit(state.stage, [("platform_changed", {"changed": changed, "platform": here}),
+                          (None, "resumed on another platform than the run last ran on ("
                            + "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
                            + "): from here on the run can differ from an uninterrupted one")], state.frames)
 

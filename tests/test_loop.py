@@ -886,8 +886,9 @@ def test_platform_info_names_the_cpu_its_widest_vector_isa_and_the_xla_flags(tmp
 
 def test_a_run_logs_its_platform_and_a_resume_on_another_one_is_logged_and_told(tmp_path, short, monkeypatch):
     """The start event carries the platform; a resume on another platform
-    logs what changed and says so. (A resume on the same platform adds
-    nothing: test_resume_after_first_stage_equals_uninterrupted_short.)"""
+    logs what changed and says so, once: a further resume on that platform
+    adds nothing. (A resume on the start's platform adds nothing either:
+    test_resume_after_first_stage_equals_uninterrupted_short.)"""
     from hypejax import runs
 
     d, full = short
@@ -906,3 +907,6 @@ def test_a_run_logs_its_platform_and_a_resume_on_another_one_is_logged_and_told(
     assert set(changed[0]["changed"]) <= {"cpu", "cpu_isa"}
     assert any("another platform" in t for t in lines)
     assert decisions([x for x in r.log if x["event"] != "platform_changed"]) == decisions(full.log)
+    r = loop.run("Pusher", dataclasses.replace(cfg, max_stages=3), jax.random.PRNGKey(3), run_dir=other, resume=True,
+                 verbose=False)
+    assert [x["changed"] for x in r.log if x["event"] == "platform_changed"] == [changed[0]["changed"]]
