@@ -19,7 +19,7 @@ top level again, once per key and variant, with
   options it chooses among (``OptionEnvConfig.observe_below``);
 * ``kept``: the run's own top level, not learned again;
 * ``LABEL:PATH=VALUE[;PATH=VALUE...]``: the preset with each dotted path of
-  ``EvaluationConfig`` set to the Python literal VALUE (``presets.overlay``),
+  ``EvaluationConfig`` set to VALUE as ``--set`` reads it (``presets.overlay``),
   e.g. ``lr3e-4:ppo.lr=3e-4`` or ``wide:ppo.num_envs=64;ppo.num_steps=32``.
 
 Each is tested on ``--episodes`` episodes of 300 steps, sampled as
@@ -32,13 +32,13 @@ each block option ran.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 
 import jax
 import numpy as np
 
 import envs
+from experiments import cli
 from hypejax import evaluation as ev
 from hypejax import hierarchy as hi
 from hypejax import loop, presets, rollouts
@@ -54,12 +54,10 @@ def variant_config(name: str, choices: int, budget: int | None = None) -> ev.Eva
     if name == "preset":
         return base
     if ":" in name:
-        changes = {}
-        for part in name.split(":", 1)[1].split(";"):
-            path, eq, value = part.partition("=")
-            if not eq:
-                raise ValueError(f"variant {name!r}: {part!r} is not PATH=VALUE")
-            changes[path.strip()] = ast.literal_eval(value.strip())
+        try:
+            changes = cli.path_values(name.split(":", 1)[1].split(";"))
+        except ValueError as e:
+            raise ValueError(f"variant {name!r}: {e}") from None
         return presets.overlay(base, changes)
     if name == "kept":
         return None

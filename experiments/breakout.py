@@ -39,7 +39,6 @@ counted in ``frames`` (all env frames the loop used for learning).
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import time
 from pathlib import Path
@@ -120,16 +119,10 @@ def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: st
     """The run's config (preset, ``--set``, budget flags) and run directory,
     checked before any heavy work: bad input exits with argparse's message
     (status 2) instead of a traceback."""
-    changes = {}
-    for item in args.overrides:
-        path, eq, text = item.partition("=")
-        if not eq or not path:
-            ap.error(f"--set expects PATH=VALUE, got {item!r}")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-        changes[path.strip()] = value
+    try:
+        changes = cli.path_values(args.overrides)
+    except ValueError as e:
+        ap.error(f"--set {e}")
     if args.max_stages is not None:
         changes["max_stages"] = args.max_stages
     if args.frame_budget is not None:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 import re
 from typing import Any
 
-__all__ = ["count", "seed_list", "strict_json", "plain"]
+__all__ = ["count", "seed_list", "path_values", "strict_json", "plain"]
 
 
 def count(minimum: int):
@@ -49,6 +50,23 @@ def seed_list(text: str) -> tuple[int, ...]:
     if len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"a seed is repeated in {text!r}")
     return tuple(seeds)
+
+
+def path_values(items: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """``PATH=VALUE`` strings (``--set``) as ``presets.overlay`` changes: each
+    VALUE a Python literal, a bare word a string. Raises ValueError naming
+    an item that is not ``PATH=VALUE``."""
+    changes = {}
+    for item in items:
+        path, eq, text = item.partition("=")
+        if not eq or not path:
+            raise ValueError(f"expects PATH=VALUE, got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        changes[path.strip()] = value
+    return changes
 
 
 def strict_json(obj: Any) -> Any:
