@@ -59,10 +59,11 @@ from hypejax.stages import (Context, Events, LoopState, Stage, discover, evaluat
 
 __all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load_hierarchy", "LoadedRun", "best_option",
            "release_compiled", "PERCEPTIONS",
-           "STOP_RULES", "LOG_NAME"]
+           "STOP_RULES", "RELEARN_FROM", "LOG_NAME"]
 
 PERCEPTIONS = ("pixels", "state")
 STOP_RULES = ("score", "evaluation")
+RELEARN_FROM = ("scratch", "last")
 LOG_NAME = runs.LOG_NAME
 
 
@@ -176,6 +177,13 @@ class HyPEConfig:
     relearn_scale: float = 2.0
     """Each re-learn gets this many times the training budget of the try before
     (``EvaluationConfig.scaled``)."""
+    relearn_from: str = "scratch"
+    """Where a re-learn of the reward level starts: ``"scratch"``, a fresh
+    initialisation; ``"last"``, the policy of the try before (PPO's warm
+    start: its parameters, a fresh learning-rate schedule and optimiser
+    state), so the frames that try spent are built on, not thrown away. The
+    first try over a level learned again (``relearn_below``) starts from
+    scratch."""
     relearn_below: int = 0
     """Times the object level a reward level chooses among is learned again
     (from its own hypotheses, on a fresh key and its own budget) once every
@@ -217,6 +225,8 @@ class HyPEConfig:
             bad("relearn_below", "an int >= 0")
         if not (np.isfinite(self.relearn_scale) and self.relearn_scale > 0):
             bad("relearn_scale", "a finite number > 0")
+        if self.relearn_from not in RELEARN_FROM:
+            bad("relearn_from", f"one of {RELEARN_FROM}")
         if self.max_stages is not None and not (is_int(self.max_stages) and self.max_stages >= 0):
             bad("max_stages", "None or an int >= 0")
         if not (self.hold_mean >= 1):

@@ -97,6 +97,8 @@ class LoopState:
     stage name; ``curve``: ``(frames, best extrinsic score)`` pairs;
     ``reward_data``: len(data) when the reward object was last tried;
     ``relearns``: times the reward level was learned again (``max_relearns``);
+    ``warm``: the policy parameters of the last reward level learned (where
+    a re-learn starts with ``relearn_from="last"``), or None;
     ``kept``: ``(score, hierarchy, levels, objects)`` of the best-scoring
     reward level while a new one is learned, or (); ``below``: the candidate
     H's latest object level was learned from, and ``below_relearns`` the
@@ -127,6 +129,7 @@ class LoopState:
     retries: int = 0
     reward_data: int = -1
     relearns: int = 0
+    warm: Any = None
     kept: tuple = ()
     below: Candidate | None = None
     below_relearns: int = 0
@@ -524,12 +527,17 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
         econf = cfg.evaluation_for(sub.depth + 1)
     level = sub.depth + 1
     s = dataclasses.replace(s, iterations=s.iterations + 1)
-    res = ev.learn_option_set(key, ctx.env, ctx.env_params, sub, src_p, cand.perception, cand.hypotheses, econf)
+    warm = s.warm if reward and s.relearns and cfg.relearn_from == "last" else None
+    res = ev.learn_option_set(key, ctx.env, ctx.env_params, sub, src_p, cand.perception, cand.hypotheses, econf,
+                              init_params=warm)
+    if reward:
+        s = dataclasses.replace(s, warm=None if res.trained is None else res.trained.params)
     frames, causal = int(res.frames), res.causal
     out.curve("evaluation", **res.metrics)
     confirmed = bool(np.asarray(causal.confirmed))
     s = s.charge(name, frames)
-    target = {"target": "reward", "partner": cand.partner} if reward else {"target": cand.name}
+    target = {"target": "reward", "partner": cand.partner, "warm_start": warm is not None} if reward else {
+        "target": cand.name}
     out.log("evaluation", source=cand.source, **target, level=level, frames=frames,
             learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
             diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(), confirmed=confirmed,
@@ -679,9 +687,10 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
                     why: str) -> LoopState:
     """A reward level that is not good enough (``score`` None: it failed
     Eq. 8 and is not on H; else it is H's top level and scored ``score``).
-    Alg. 1 may improve a level while the loop runs: learn it again from
-    scratch with ``relearn_scale`` times the budget of the last try, up to
-    ``max_relearns`` times, keeping the best-scoring level; then learn the
+    Alg. 1 may improve a level while the loop runs: learn it again (from
+    scratch, or on from the last try: ``relearn_from``) with ``relearn_scale``
+    times the budget of the last try, up to ``max_relearns`` times, keeping
+    the best-scoring level; then learn the
     object level it chooses among again (``relearn_below`` times) and the
     reward level over that; then stop on the best (candidate None and not
     finished: no reward level was ever confirmed, the caller goes on)."""
@@ -693,10 +702,12 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
     s = dataclasses.replace(s, candidate=None, kept=kept)
     if s.relearns < cfg.max_relearns:
         factor = float(cfg.relearn_scale ** (s.relearns + 1))
+        on = cfg.relearn_from == "last" and s.warm is not None
         out.log("relearn", target="reward", attempt=s.relearns + 1, max_relearns=cfg.max_relearns,
-                budget_factor=factor, why=why, kept_score=kept[0] if kept else None)
-        out.say(f"the reward level {why}: learning it again with {factor:g}x the budget "
-                f"({s.relearns + 1} of {cfg.max_relearns})")
+                budget_factor=factor, start="last" if on else "scratch", why=why,
+                kept_score=kept[0] if kept else None)
+        out.say(f"the reward level {why}: {'training its last try further' if on else 'learning it again'} with "
+                f"{factor:g}x the budget ({s.relearns + 1} of {cfg.max_relearns})")
         return dataclasses.replace(s, candidate=cand, relearns=s.relearns + 1)
     below = s.below
     if (s.below_relearns < cfg.relearn_below and below is not None and s.levels

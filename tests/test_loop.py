@@ -375,6 +375,40 @@ def test_a_reward_level_below_the_threshold_is_learned_again_with_twice_the_budg
     assert len(scores) == 2 and state.curve[-1][1] == max(scores)
 
 
+def test_a_reward_level_learned_again_from_its_last_try_starts_from_that_policy(tmp_path):
+    # A learning rate of ~0: training leaves a policy where it started, so the
+    # re-learn's policy is its starting point.
+    still = _tiny_reward_eval()
+    still = dataclasses.replace(still, ppo=dataclasses.replace(still.ppo, lr=1e-12))
+    cfg = tiny_pusher(reward_evaluation=still, max_iterations=6, max_relearns=1, relearn_scale=1.0,
+                      relearn_from="last")
+    ctx, state, _ = _at_reward_candidate(cfg)
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(2))
+    first_eval = [f for e, f in events if e == "evaluation"][-1]
+    relearn = [f for e, f in events if e == "relearn"]
+    assert not first_eval["warm_start"] and relearn[0]["start"] == "last" and relearn[0]["budget_factor"] == 1.0
+    first = state.kept[1].levels[-1].params
+    assert_trees_equal(state.warm, first)
+    # The starting point survives a checkpoint between the tries.
+    checkpoint.save_tree(tmp_path / "s", state)
+    back, _ = checkpoint.load_tree(tmp_path / "s")
+    assert_trees_equal(back.warm, first)
+    state, events = stages.evaluate(ctx, back, jax.random.PRNGKey(3))
+    second_eval = [f for e, f in events if e == "evaluation"][-1]
+    assert second_eval["warm_start"] and second_eval["frames"] == first_eval["frames"]
+    assert state.finished and state.hierarchy.depth == 2
+    second = state.warm
+    for a, b in zip(jax.tree.leaves(second), jax.tree.leaves(first)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    # From scratch, the same key gives another policy.
+    scratch = dataclasses.replace(cfg, relearn_from="scratch")
+    ctx2 = stages.Context(ctx.env, ctx.env_params, scratch)
+    state2, _ = stages.evaluate(ctx2, dataclasses.replace(back, warm=None), jax.random.PRNGKey(3))
+    other = state2.warm
+    assert max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+               for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(first))) > 1e-3
+
+
 def test_a_reward_level_below_the_threshold_on_every_try_has_the_level_below_it_learned_again(tmp_path):
     # Threshold 2.0: no reward level reaches it. max_relearns 0, relearn_below 1.
     cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=6, relearn_below=1)
@@ -420,6 +454,8 @@ def test_max_relearns_and_relearn_scale_are_validated():
         tiny_pusher(max_relearns=-1)
     with pytest.raises(ValueError, match="relearn_scale"):
         tiny_pusher(relearn_scale=0.0)
+    with pytest.raises(ValueError, match="relearn_from"):
+        tiny_pusher(relearn_from="best")
 
 
 @dataclasses.dataclass(frozen=True)
