@@ -8,6 +8,8 @@ Runs :func:`hypejax.loop.run` (random data -> paddle from the primitive
 actions -> paddle options -> ball from the paddle -> ball option, each step
 decided by the paper's tests) and writes to the run directory:
 
+* ``config.txt``           the configuration the run started with (``--set`` included)
+                           and its hash,
 * ``metrics.jsonl``        every decision of the loop (one JSON object a line),
 * ``curves/NN_stage.npz``  the inner learning curves of each stage (CMA-ES loss and
                            F1 per generation, PPO / CMA-ES metrics per update),

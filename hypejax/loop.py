@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import pprint
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -416,6 +417,10 @@ def run(
     here = runs.platform_info()
     if state is None:
         rd.clear()
+        # What made the run, for its reader: a --set or a changed preset is
+        # otherwise only a hash in the log.
+        rd.save_config(f"# config_hash {meta['config_hash']}: hypejax.loop.config_hash, over repr(config) "
+                       f"without max_stages\n{pprint.pformat(dataclasses.replace(config, max_stages=None), width=110)}\n")
         state = LoopState(hierarchy=hi.hierarchy(env.num_actions))
         rd.emit(0, [("start", {"config_hash": meta["config_hash"], "env": meta["env"], "perception": config.perception,
                                "platform": here})])

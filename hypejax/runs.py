@@ -27,9 +27,10 @@ import numpy as np
 
 from hypejax import checkpoint
 
-__all__ = ["RunDir", "LOG_NAME", "to_json", "read_log", "write_tensorboard", "platform_info"]
+__all__ = ["RunDir", "LOG_NAME", "CONFIG_NAME", "to_json", "read_log", "write_tensorboard", "platform_info"]
 
 LOG_NAME = "metrics.jsonl"
+CONFIG_NAME = "config.txt"
 RUN_KEYS = ("config_hash", "env", "key")
 
 
@@ -129,6 +130,16 @@ class RunDir:
             shutil.rmtree(self.path / "curves", ignore_errors=True)
             (self.path / LOG_NAME).unlink(missing_ok=True)
         self.log = []
+
+    def save_config(self, text: str) -> None:
+        """``config.txt``: the configuration a fresh run starts with (atomic;
+        nothing without a directory). A resume keeps it: its config hash
+        equals the start's."""
+        if self.path is None:
+            return
+        tmp = checkpoint.confine(self.path, f".{CONFIG_NAME}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, checkpoint.confine(self.path, CONFIG_NAME))
 
     def save_curves(self, name: str, curves: dict) -> None:
         """``curves/name.npz`` (atomic; nothing when ``curves`` is empty)."""

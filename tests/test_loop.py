@@ -920,6 +920,17 @@ def test_platform_info_names_the_cpu_its_widest_vector_isa_and_the_xla_flags(tmp
     json.dumps(p)  # it goes into the decision log as it is
 
 
+def test_a_run_dir_holds_the_config_it_was_started_with(short):
+    d, full = short
+    text = (d / "config.txt").read_text()
+    first, rest = text.split("\n", 1)
+    assert first.startswith(f"# config_hash {full.log[0]['config_hash']}:")
+    assert rest.startswith("HyPEConfig(") and "max_stages=None" in rest
+    for f in dataclasses.fields(loop.HyPEConfig):
+        assert f"{f.name}=" in rest, f.name
+    assert "relearn_from='scratch'" in rest and "reward_threshold=2.0" in rest
+
+
 def test_a_run_logs_its_platform_and_a_resume_on_another_one_is_logged_and_told(tmp_path, short, monkeypatch):
     """The start event carries the platform; a resume on another platform
     logs what changed and says so, once: a further resume on that platform
