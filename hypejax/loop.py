@@ -64,7 +64,7 @@ __all__ = ["HyPEConfig", "HyPEResult", "next_stage", "run", "config_hash", "load
 
 PERCEPTIONS = ("pixels", "state")
 STOP_RULES = ("score", "evaluation")
-RELEARN_FROM = ("scratch", "last")
+RELEARN_FROM = ("scratch", "last", "near")
 LOG_NAME = runs.LOG_NAME
 
 
@@ -182,9 +182,15 @@ class HyPEConfig:
     """Where a re-learn of the reward level starts: ``"scratch"``, a fresh
     initialisation; ``"last"``, the policy of the try before (PPO's warm
     start: its parameters, a fresh learning-rate schedule and optimiser
-    state), so the frames that try spent are built on, not thrown away. The
-    first try over a level learned again (``relearn_below``) starts from
-    scratch."""
+    state), so the frames that try spent are built on, not thrown away;
+    ``"near"``, the try before when it may be at the threshold already (the
+    one-sided Clopper-Pearson upper bound, ``stop_z``, of its success rate
+    over its scoring episodes reaches it: :func:`~hypejax.stages.success_upper_bound`),
+    trained further on its own budget, else from scratch with
+    ``relearn_scale``'s budget. ``"near"`` reads the score as a success rate
+    (``stop_rule="score"``, a threshold in (0, 1]), and a try that failed
+    Eq. (8) is learned again from scratch. The first try over a level learned
+    again (``relearn_below``) starts from scratch."""
     relearn_below: int = 0
     """Times the object level a reward level chooses among is learned again
     (from its own hypotheses, on a fresh key and its own budget) once every
@@ -228,6 +234,10 @@ class HyPEConfig:
             bad("relearn_scale", "a finite number > 0")
         if self.relearn_from not in RELEARN_FROM:
             bad("relearn_from", f"one of {RELEARN_FROM}")
+        if self.relearn_from == "near" and not (self.stop_rule == "score" and 0 < self.reward_threshold <= 1):
+            raise ValueError("HyPEConfig.relearn_from='near' reads the score as a success rate: it needs "
+                             f"stop_rule='score' and 0 < reward_threshold <= 1, got stop_rule={self.stop_rule!r}, "
+                             f"reward_threshold={self.reward_threshold!r}")
         if self.max_stages is not None and not (is_int(self.max_stages) and self.max_stages >= 0):
             bad("max_stages", "None or an int >= 0")
         if not (self.hold_mean >= 1):

@@ -296,6 +296,10 @@ PUSHER_LOOP = HyPEConfig(
     # (400k): on four block sets whose first reward option scored 0.53-0.78,
     # the one learned on 400k succeeded in 0.78-0.89 of test episodes.
     max_relearns=1,
+    # A near miss (its success rate's upper bound reaches 0.9) is trained
+    # further on 200k instead: continued, near misses passed, while tries
+    # far below stayed there (RESULTS.md).
+    relearn_from="near",
     # Below 0.9 on both tries, the block options set the ceiling (a push
     # head that moves the block the wrong way, or a direction missing):
     # learn the block level once more and the reward level over it.

@@ -41,7 +41,7 @@ from hypejax import rollouts
 
 __all__ = ["LoopState", "LearnedObject", "Candidate", "Level", "Context", "Events", "Stage", "random_data",
            "record_data", "discover", "propose", "propose_reward", "evaluate", "finish", "reward_lower_bound",
-           "reward_upper_bound", "remnant_fraction"]
+           "reward_upper_bound", "success_upper_bound", "remnant_fraction"]
 
 
 @checkpoint.register
@@ -527,7 +527,9 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
         econf = cfg.evaluation_for(sub.depth + 1)
     level = sub.depth + 1
     s = dataclasses.replace(s, iterations=s.iterations + 1)
-    warm = s.warm if reward and s.relearns and cfg.relearn_from == "last" else None
+    warm = s.warm if reward and s.relearns and cfg.relearn_from != "scratch" else None
+    if warm is not None and cfg.relearn_from == "near":
+        econf = cfg.reward_evaluation  # a near miss is trained further on its own budget
     res = ev.learn_option_set(key, ctx.env, ctx.env_params, sub, src_p, cand.perception, cand.hypotheses, econf,
                               init_params=warm)
     if reward:
@@ -638,7 +640,8 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
     if lvl.kind == "reward":
         # Nothing joins the chain above a reward level, so data recorded
         # with it could change no later decision: learn it again or stop.
-        return _improve_reward(ctx, s, out, cand, best_bound, f"scores {best_bound:.3f} < {cfg.reward_threshold}")
+        return _improve_reward(ctx, s, out, cand, best_bound, f"scores {best_bound:.3f} < {cfg.reward_threshold}",
+                               episodes if cfg.stop_rule == "score" else 0)
     if s.pending is not None:
         # Learned again for the reward level waiting above it: its hypothesis
         # does not depend on which options below recorded the data.
@@ -684,13 +687,14 @@ def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: i
 
 
 def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, score: float | None,
-                    why: str) -> LoopState:
+                    why: str, episodes: int = 0) -> LoopState:
     """A reward level that is not good enough (``score`` None: it failed
     Eq. 8 and is not on H; else it is H's top level and scored ``score``).
     Alg. 1 may improve a level while the loop runs: learn it again (from
-    scratch, or on from the last try: ``relearn_from``) with ``relearn_scale``
-    times the budget of the last try, up to ``max_relearns`` times, keeping
-    the best-scoring level; then learn the
+    scratch, or on from the last try, scored on ``episodes``:
+    ``relearn_from``) with ``relearn_scale`` times the budget of the last
+    try, up to ``max_relearns`` times, keeping the best-scoring level; then
+    learn the
     object level it chooses among again (``relearn_below`` times) and the
     reward level over that; then stop on the best (candidate None and not
     finished: no reward level was ever confirmed, the caller goes on)."""
@@ -701,8 +705,12 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
         s = _without_top(s)
     s = dataclasses.replace(s, candidate=None, kept=kept)
     if s.relearns < cfg.max_relearns:
-        factor = float(cfg.relearn_scale ** (s.relearns + 1))
-        on = cfg.relearn_from == "last" and s.warm is not None
+        on = s.warm is not None and (cfg.relearn_from == "last" or (
+            cfg.relearn_from == "near" and score is not None and episodes > 0
+            and float(success_upper_bound(score * episodes, episodes, cfg.stop_z)) >= cfg.reward_threshold))
+        if not on:
+            s = dataclasses.replace(s, warm=None)
+        factor = 1.0 if on and cfg.relearn_from == "near" else float(cfg.relearn_scale ** (s.relearns + 1))
         out.log("relearn", target="reward", attempt=s.relearns + 1, max_relearns=cfg.max_relearns,
                 budget_factor=factor, start="last" if on else "scratch", why=why,
                 kept_score=kept[0] if kept else None)
@@ -823,6 +831,19 @@ def reward_upper_bound(total: Any, n: Any, z: float) -> np.ndarray:
 
     c = np.maximum(np.asarray(total, np.float64), 0.0)
     return stats.chi2.ppf(stats.norm.cdf(z), 2.0 * (c + 1.0)) / 2.0 / np.maximum(np.asarray(n, np.float64), 1.0)
+
+
+def success_upper_bound(successes: Any, n: Any, z: float) -> np.ndarray:
+    """One-sided upper confidence bound on a success rate from ``successes``
+    of ``n`` episodes (returns in [0, 1]): Clopper and Pearson's exact
+    ``beta.ppf(1 - a, c + 1, n - c)`` with ``a = norm.sf(z)`` (1 where
+    ``c >= n``; float64). 26 successes of 32 bound the rate at 0.915, 25 of
+    32 at 0.893 (z = 1.645)."""
+    from scipy import stats
+
+    n = np.maximum(np.asarray(n, np.float64), 1.0)
+    c = np.clip(np.rint(np.asarray(successes, np.float64)), 0.0, n)
+    return np.where(c >= n, 1.0, stats.beta.ppf(stats.norm.cdf(z), c + 1.0, np.maximum(n - c, 1.0)))
 
 
 def reward_lower_bound(total: Any, steps: Any, z: float) -> np.ndarray:

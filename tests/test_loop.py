@@ -409,6 +409,42 @@ def test_a_reward_level_learned_again_from_its_last_try_starts_from_that_policy(
                for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(first))) > 1e-3
 
 
+@pytest.mark.parametrize("threshold, near", [(0.7, True), (0.95, False)])
+def test_near_relearns_a_try_whose_success_bound_reaches_the_threshold_further_and_others_from_scratch(threshold,
+                                                                                                        near):
+    # Two scoring episodes without a success bound the rate at 0.776: a
+    # threshold of 0.7 may be met already, 0.95 may not.
+    cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=6, max_relearns=1,
+                      relearn_from="near", reward_threshold=threshold)
+    ctx, state, _ = _at_reward_candidate(cfg)
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(2))
+    added = [f for e, f in events if e == "added"][-1]
+    relearn = [f for e, f in events if e == "relearn"][-1]
+    bound = float(stages.success_upper_bound(added["best"] * added["score_episodes"], added["score_episodes"],
+                                             cfg.stop_z))
+    assert (bound >= threshold) == near
+    assert relearn["start"] == ("last" if near else "scratch")
+    assert relearn["budget_factor"] == (1.0 if near else cfg.relearn_scale)
+    assert (state.warm is not None) == near
+    first_frames = [f for e, f in events if e == "evaluation"][-1]["frames"]
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(3))
+    second = [f for e, f in events if e == "evaluation"][-1]
+    assert second["warm_start"] == near
+    # 128 training steps again (trained further), or twice them from scratch.
+    assert second["frames"] - first_frames == (0 if near else 128)
+
+
+def test_success_upper_bound_is_clopper_pearson():
+    from scipy import stats
+
+    np.testing.assert_allclose(stages.success_upper_bound([26, 25, 0], [32, 32, 2], 1.645),
+                               [stats.beta.ppf(stats.norm.cdf(1.645), 27, 6), stats.beta.ppf(stats.norm.cdf(1.645), 26, 7),
+                                1 - (1 - stats.norm.cdf(1.645)) ** 0.5], rtol=1e-9)
+    assert stages.success_upper_bound(32, 32, 1.645) == 1.0
+    b = stages.success_upper_bound(np.arange(33), 32, 1.645)
+    assert np.all(np.diff(b) > 0) and b[26] > 0.9 > b[25]
+
+
 def test_a_reward_level_below_the_threshold_on_every_try_has_the_level_below_it_learned_again(tmp_path):
     # Threshold 2.0: no reward level reaches it. max_relearns 0, relearn_below 1.
     cfg = tiny_pusher(reward_evaluation=_tiny_reward_eval(), max_iterations=6, relearn_below=1)
@@ -456,6 +492,10 @@ def test_max_relearns_and_relearn_scale_are_validated():
         tiny_pusher(relearn_scale=0.0)
     with pytest.raises(ValueError, match="relearn_from"):
         tiny_pusher(relearn_from="best")
+    with pytest.raises(ValueError, match="success rate"):
+        tiny_pusher(relearn_from="near")  # its threshold, 2.0, is not a success rate
+    with pytest.raises(ValueError, match="success rate"):
+        tiny_pusher(relearn_from="near", reward_threshold=0.9, stop_rule="evaluation")
 
 
 @dataclasses.dataclass(frozen=True)
