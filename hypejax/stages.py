@@ -98,7 +98,8 @@ class LoopState:
     ``reward_data``: len(data) when the reward object was last tried;
     ``relearns``: times the reward level was learned again (``max_relearns``);
     ``warm``: the policy parameters of the last reward level learned (where
-    a re-learn starts with ``relearn_from="last"``), or None;
+    a re-learn starts with ``relearn_from`` "last", or "near" for a near
+    miss), or None;
     ``kept``: ``(score, hierarchy, levels, objects)`` of the best-scoring
     reward level while a new one is learned, or (); ``below``: the candidate
     H's latest object level was learned from, and ``below_relearns`` the
@@ -694,8 +695,7 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
     scratch, or on from the last try, scored on ``episodes``:
     ``relearn_from``) with ``relearn_scale`` times the budget of the last
     try, up to ``max_relearns`` times, keeping the best-scoring level; then
-    learn the
-    object level it chooses among again (``relearn_below`` times) and the
+    learn the object level it chooses among again (``relearn_below`` times) and the
     reward level over that; then stop on the best (candidate None and not
     finished: no reward level was ever confirmed, the caller goes on)."""
     cfg, kept = ctx.config, s.kept
