@@ -509,8 +509,6 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     name = "evaluate_reward" if reward else f"evaluate_{cand.name}"
     if reward:
         sub, src_p, econf = s.hierarchy, s.objects[-1].perception, cfg.reward_evaluation
-        if s.relearns:
-            econf = econf.scaled(cfg.relearn_scale ** s.relearns)
     else:
         # By name: a level learned again under a reward level (relearn_below)
         # is not at the BFS position the loop has moved on to.
@@ -529,8 +527,8 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     level = sub.depth + 1
     s = dataclasses.replace(s, iterations=s.iterations + 1)
     warm = s.warm if reward and s.relearns and cfg.relearn_from != "scratch" else None
-    if warm is not None and cfg.relearn_from == "near":
-        econf = cfg.reward_evaluation  # a near miss is trained further on its own budget
+    if reward and s.relearns:
+        econf = econf.scaled(_relearn_factor(cfg, s.relearns, warm is not None))
     res = ev.learn_option_set(key, ctx.env, ctx.env_params, sub, src_p, cand.perception, cand.hypotheses, econf,
                               init_params=warm)
     if reward:
@@ -710,7 +708,7 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
             and float(success_upper_bound(score * episodes, episodes, cfg.stop_z)) >= cfg.reward_threshold))
         if not on:
             s = dataclasses.replace(s, warm=None)
-        factor = 1.0 if on and cfg.relearn_from == "near" else float(cfg.relearn_scale ** (s.relearns + 1))
+        factor = _relearn_factor(cfg, s.relearns + 1, on)
         out.log("relearn", target="reward", attempt=s.relearns + 1, max_relearns=cfg.max_relearns,
                 budget_factor=factor, start="last" if on else "scratch", why=why,
                 kept_score=kept[0] if kept else None)
@@ -736,6 +734,14 @@ def _improve_reward(ctx: Context, s: LoopState, out: Events, cand: Candidate, sc
     if not kept:
         return s
     return _end_on_kept(cfg, s, out, "no level can be added above it")
+
+
+def _relearn_factor(cfg: Any, attempt: int, warm: bool) -> float:
+    """The training budget of re-learn ``attempt`` (1, 2, ...) of the reward
+    level, in units of the first try's: a near miss trained further
+    (``relearn_from="near"``) keeps its own, any other ``relearn_scale``
+    to the power ``attempt``."""
+    return 1.0 if warm and cfg.relearn_from == "near" else float(cfg.relearn_scale ** attempt)
 
 
 def _without_top(s: LoopState) -> LoopState:
