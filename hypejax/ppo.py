@@ -81,6 +81,16 @@ class PPOConfig:
             ``V(final_observation)``; switch off only for envs that never
             truncate (it costs one extra value pass over the rollout).
         adam_eps: Adam epsilon.
+        stop_return: when set, training ends early once the learner already
+            earns it: after an update whose most recent finished episodes
+            (whole updates, newest first, until they hold ``stop_episodes``)
+            have a mean undiscounted return >= ``stop_return``, later updates
+            take no environment steps and leave the parameters as they are.
+            A learner whose task has a success return (1 per solved
+            episode) then spends its budget only until it solves the task
+            that often. None trains for the whole budget.
+        stop_episodes: finished episodes the ``stop_return`` test reads
+            (read from at most the last ``stop_episodes`` updates).
     """
 
     num_envs: int = 4
@@ -100,10 +110,12 @@ class PPOConfig:
     clip_value: bool = True
     bootstrap_truncation: bool = True
     adam_eps: float = 1e-5
+    stop_return: float | None = None
+    stop_episodes: int = 64
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "num_steps", "total_timesteps", "update_epochs",
-                     "num_minibatches"):
+                     "num_minibatches", "stop_episodes"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"PPOConfig.{name} must be a positive int, got {v!r}")
@@ -129,6 +141,9 @@ class PPOConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"PPOConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.stop_return is not None and (isinstance(self.stop_return, bool)
+                                             or not np.isfinite(self.stop_return)):
+            raise ValueError(f"PPOConfig.stop_return must be a finite number or None, got {self.stop_return!r}")
 
     @property
     def batch_size(self) -> int:
@@ -190,7 +205,10 @@ class TrainOutput:
             reports ``info["env_steps"]`` per step, a semi-MDP such as
             :class:`~hypejax.option_env.OptionEnv` holding options, counts
             those; else one per step), ``finite`` (bool: every loss and
-            gradient of the update was finite).
+            gradient of the update was finite); with ``stop_return`` also
+            ``stopped`` (bool: the update was skipped, the return already
+            reached; it then reports zeros and ``env_steps`` counts only the
+            updates that ran).
         total_env_steps: int32 scalar, environment steps taken.
         finite: bool scalar, every update was finite.
         first_nonfinite_update: int32 scalar, index of the first non-finite
@@ -591,19 +609,57 @@ def make_train(
             return (params, opt_state, ro.runner), metrics
 
         xs = (jax.random.split(key, cfg.num_updates), jnp.arange(cfg.num_updates))
-        (params, _, _), metrics = jax.lax.scan(update_step, (params, opt_state, runner), xs)
+        carry = (params, opt_state, runner)
+        if cfg.stop_return is None:
+            (params, _, _), metrics = jax.lax.scan(update_step, carry, xs)
+            total_steps = jnp.asarray(cfg.num_updates * cfg.batch_size, jnp.int32)
+        else:
+            (params, _, _), metrics = _scan_until_return(update_step, carry, xs, cfg)
+            total_steps = metrics["env_steps"][-1]
         fin = metrics["finite"]
         first_bad = jnp.where(fin.all(), -1, jnp.argmin(fin)).astype(jnp.int32)
         return TrainOutput(
             params=params,
             metrics=metrics,
-            total_env_steps=jnp.asarray(cfg.num_updates * cfg.batch_size, jnp.int32),
+            total_env_steps=total_steps,
             finite=fin.all(),
             first_nonfinite_update=first_bad,
             invalid_hparams=bad_hp,
         )
 
     return train
+
+
+def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfig) -> tuple[Any, dict]:
+    """``lax.scan(update_step, carry, xs)`` that skips every update after the
+    one at which ``cfg.stop_return`` is reached (see :class:`PPOConfig`).
+
+    A skipped update leaves the carry unchanged and reports zeros
+    (``base_steps`` 0, ``finite`` True); ``metrics["stopped"]`` marks it and
+    ``env_steps`` counts only the updates that ran."""
+    k, window = cfg.stop_episodes, cfg.stop_episodes
+    out_shape = jax.eval_shape(update_step, carry, jax.tree.map(lambda x: x[0], xs))[1]
+    skipped = {n: jnp.zeros(a.shape, a.dtype) for n, a in out_shape.items()}
+    skipped["finite"] = jnp.ones((), bool)
+
+    def step(c, x):
+        inner, win_r, win_n, stopped = c
+        inner, m = jax.lax.cond(stopped, lambda: (inner, skipped), lambda: update_step(inner, x))
+        n_new = jnp.where(stopped, 0, m["episodes"])
+        # Newest update first; an update with no finished episode adds nothing.
+        win_r = jnp.where(stopped, win_r, jnp.roll(win_r, 1).at[0].set(m["mean_return"] * n_new))
+        win_n = jnp.where(stopped, win_n, jnp.roll(win_n, 1).at[0].set(n_new))
+        use = (jnp.cumsum(win_n) - win_n) < k
+        n, total = (win_n * use).sum(), (win_r * use).sum()
+        reached = (n >= k) & (total >= cfg.stop_return * n)
+        m = dict(m, stopped=stopped)
+        return (inner, win_r, win_n, stopped | reached), m
+
+    init = (carry, jnp.zeros(window, jnp.float32), jnp.zeros(window, jnp.int32), jnp.zeros((), bool))
+    (carry, _, _, _), metrics = jax.lax.scan(step, init, xs)
+    ran = (~metrics["stopped"]).astype(jnp.int32)
+    metrics["env_steps"] = (jnp.cumsum(ran) * cfg.batch_size).astype(jnp.int32)
+    return carry, metrics
 
 
 def check_finite(output: Any, name: str) -> None:

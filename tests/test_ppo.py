@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import flax.linen as nn
 import gymnax
 import jax
@@ -291,6 +293,72 @@ def test_rollout_gae_targets_tiny_env():
     assert float(ret_sum) == pytest.approx(r[episode_of_step < 3].sum(), rel=1e-5)
 
 
+# ------------------------------------------------------- early stop
+# A constant learning rate, so that the parameters do not depend on the
+# number of updates the budget allows (the annealed schedule does).
+STOP_BASE = PPOConfig(num_envs=4, num_steps=32, total_timesteps=4 * 32 * 12, update_epochs=2,
+                      num_minibatches=2, lr=1e-3, anneal_lr=False)
+
+
+def _first_reached(ret, eps, target, k):
+    """The first update after which the newest whole updates holding >= k
+    finished episodes have mean return >= target (None: never)."""
+    for u in range(len(ret)):
+        n = total = 0
+        for j in range(u, max(u - k, -1), -1):
+            if n >= k:
+                break
+            n, total = n + eps[j], total + ret[j] * eps[j]
+        if n >= k and total >= target * n:
+            return u
+    return None
+
+
+def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
+    env, params = cartpole
+    net, key = ActorCritic(2, hidden=16), jax.random.PRNGKey(0)
+    full = jax.jit(make_train(STOP_BASE, env, params, net))(key)
+    m = jax.tree.map(np.asarray, full.metrics)
+    # A target the run crosses early: the mean of its first updates' episodes.
+    target = float((m["mean_return"][:3] * m["episodes"][:3]).sum() / m["episodes"][:3].sum())
+    u = _first_reached(m["mean_return"], m["episodes"], target, 8)
+    assert u is not None and u < STOP_BASE.num_updates - 2
+    cfg = dataclasses.replace(STOP_BASE, stop_return=target, stop_episodes=8)
+    stop = jax.jit(make_train(cfg, env, params, net))(key)
+    s = jax.tree.map(np.asarray, stop.metrics)
+    # Up to the stop the run is the full one; after it nothing runs.
+    for name in ("mean_return", "episodes", "total_loss", "base_steps"):
+        np.testing.assert_allclose(s[name][: u + 1], m[name][: u + 1], rtol=1e-5)
+    np.testing.assert_array_equal(s["stopped"], np.arange(STOP_BASE.num_updates) > u)
+    assert (s["base_steps"][u + 1:] == 0).all() and (s["episodes"][u + 1:] == 0).all()
+    np.testing.assert_array_equal(s["env_steps"], STOP_BASE.batch_size * np.minimum(
+        np.arange(1, STOP_BASE.num_updates + 1), u + 1))
+    assert int(stop.total_env_steps) == (u + 1) * STOP_BASE.batch_size and bool(stop.finite)
+    # The parameters are those at the stop: a budget twice as long ends on the same ones.
+    longer = dataclasses.replace(cfg, total_timesteps=2 * cfg.total_timesteps)
+    again = jax.jit(make_train(longer, env, params, net))(key)
+    _close(again.params, stop.params)
+    assert int(again.total_env_steps) == int(stop.total_env_steps)
+    # vmap over keys equals one run per key (a skipped update under vmap is a select).
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    batched = jax.jit(jax.vmap(make_train(cfg, env, params, net)))(keys)
+    for i in range(2):
+        one = jax.jit(make_train(cfg, env, params, net))(keys[i])
+        _close(jax.tree.map(lambda x: x[i], batched.params), one.params)
+        np.testing.assert_array_equal(np.asarray(batched.metrics["stopped"][i]), np.asarray(one.metrics["stopped"]))
+
+
+def test_an_unreached_stop_return_trains_the_whole_budget(cartpole):
+    env, params = cartpole
+    net, key = ActorCritic(2, hidden=16), jax.random.PRNGKey(1)
+    full = jax.jit(make_train(STOP_BASE, env, params, net))(key)
+    never = jax.jit(make_train(dataclasses.replace(STOP_BASE, stop_return=1e6), env, params, net))(key)
+    _close(never.params, full.params)
+    assert not np.asarray(never.metrics["stopped"]).any()
+    assert int(never.total_env_steps) == int(full.total_env_steps) == STOP_BASE.num_updates * STOP_BASE.batch_size
+    assert "stopped" not in full.metrics
+
+
 # ------------------------------------------------------------ NaN checks
 def test_nonfinite_loss_flagged_and_named(small):
     _, one, batch = small
@@ -342,6 +410,10 @@ def test_config_validation():
         PPOConfig(num_envs=0)
     with pytest.raises(ValueError, match="gamma"):
         PPOConfig(gamma=1.5)
+    with pytest.raises(ValueError, match="stop_return"):
+        PPOConfig(stop_return=float("nan"))
+    with pytest.raises(ValueError, match="stop_episodes"):
+        PPOConfig(stop_return=0.9, stop_episodes=0)
 
 
 def test_bad_inputs_rejected(cartpole):
