@@ -434,6 +434,24 @@ def test_near_relearns_a_try_whose_success_bound_reaches_the_threshold_further_a
     assert second["frames"] - first_frames == (0 if near else 128)
 
 
+def test_a_reward_level_whose_ppo_reaches_its_stop_return_is_charged_the_frames_it_used():
+    r = _tiny_reward_eval()
+    budget = 4 * r.ppo.batch_size
+    # Any return reaches -1: PPO stops after the first update that finishes an
+    # episode (8-step episodes: every update of 32 steps finishes some).
+    r = dataclasses.replace(r, ppo=dataclasses.replace(r.ppo, stop_return=-1.0, stop_episodes=1, total_timesteps=budget))
+    cfg = tiny_pusher(reward_evaluation=r, max_iterations=6)
+    ctx, state, _ = _at_reward_candidate(cfg)
+    ctx = stages.Context(ctx.env, ctx.env_params.replace(max_steps_in_episode=8), cfg)
+    state, events = stages.evaluate(ctx, state, jax.random.PRNGKey(2))
+    evaluation = [f for e, f in events if e == "evaluation"][-1]
+    assert evaluation["train_stopped_at"] == r.ppo.batch_size
+    measuring = 2 * r.eval_envs * r.eval_steps
+    assert evaluation["frames"] == r.ppo.batch_size + measuring < budget + measuring
+    assert dict(state.ledger)["evaluate_reward"] == evaluation["frames"]
+    assert any("reached its stop return" in str(f) for e, f in events if e is None)
+
+
 def test_success_upper_bound_is_clopper_pearson():
     from scipy import stats
 
