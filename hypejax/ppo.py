@@ -88,7 +88,10 @@ class PPOConfig:
             take no environment steps and leave the parameters as they are.
             A learner whose task has a success return (1 per solved
             episode) then spends its budget only until it solves the task
-            that often. None trains for the whole budget.
+            that often. The test is repeated after every update, so one
+            lucky window stops the run too: read the threshold as a point
+            estimate looked at many times, not as a confidence bound. None
+            trains for the whole budget.
         stop_episodes: finished episodes the ``stop_return`` test reads
             (read from at most the last ``stop_episodes`` updates).
     """
