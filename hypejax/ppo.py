@@ -640,7 +640,7 @@ def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfi
     A skipped update leaves the carry unchanged and reports zeros
     (``base_steps`` 0, ``finite`` True); ``metrics["stopped"]`` marks it and
     ``env_steps`` counts only the updates that ran."""
-    k, window = cfg.stop_episodes, cfg.stop_episodes
+    k = cfg.stop_episodes
     out_shape = jax.eval_shape(update_step, carry, jax.tree.map(lambda x: x[0], xs))[1]
     skipped = {n: jnp.zeros(a.shape, a.dtype) for n, a in out_shape.items()}
     skipped["finite"] = jnp.ones((), bool)
@@ -658,7 +658,7 @@ def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfi
         m = dict(m, stopped=stopped)
         return (inner, win_r, win_n, stopped | reached), m
 
-    init = (carry, jnp.zeros(window, jnp.float32), jnp.zeros(window, jnp.int32), jnp.zeros((), bool))
+    init = (carry, jnp.zeros(k, jnp.float32), jnp.zeros(k, jnp.int32), jnp.zeros((), bool))
     (carry, _, _, _), metrics = jax.lax.scan(step, init, xs)
     ran = (~metrics["stopped"]).astype(jnp.int32)
     metrics["env_steps"] = (jnp.cumsum(ran) * cfg.batch_size).astype(jnp.int32)
