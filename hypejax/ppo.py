@@ -648,10 +648,9 @@ def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfi
     def step(c, x):
         inner, win_r, win_n, stopped = c
         inner, m = jax.lax.cond(stopped, lambda: (inner, skipped), lambda: update_step(inner, x))
-        n_new = jnp.where(stopped, 0, m["episodes"])
-        # Newest update first; an update with no finished episode adds nothing.
-        win_r = jnp.where(stopped, win_r, jnp.roll(win_r, 1).at[0].set(m["mean_return"] * n_new))
-        win_n = jnp.where(stopped, win_n, jnp.roll(win_n, 1).at[0].set(n_new))
+        # Newest update first. Once stopped the window is never read again.
+        win_r = jnp.roll(win_r, 1).at[0].set(m["mean_return"] * m["episodes"])
+        win_n = jnp.roll(win_n, 1).at[0].set(m["episodes"])
         use = (jnp.cumsum(win_n) - win_n) < k
         n, total = (win_n * use).sum(), (win_r * use).sum()
         reached = (n >= k) & (total >= cfg.stop_return * n)

@@ -539,10 +539,10 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     s = s.charge(name, frames)
     target = {"target": "reward", "partner": cand.partner, "warm_start": warm is not None} if reward else {
         "target": cand.name}
-    stopped = np.asarray(res.metrics.get("stopped", False))
-    if stopped.any():
-        # PPO reached its stop_return before its budget: the frames it did use.
-        target["train_stopped_at"] = int(res.train_frames)
+    # PPO reached its stop_return before its budget: the frames it did use.
+    stopped_at = int(res.train_frames) if np.asarray(res.metrics.get("stopped", False)).any() else None
+    if stopped_at is not None:
+        target["train_stopped_at"] = stopped_at
     out.log("evaluation", source=cand.source, **target, level=level, frames=frames,
             learned=np.asarray(causal.learned).tolist(), random=np.asarray(causal.random).tolist(),
             diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(), confirmed=confirmed,
@@ -554,9 +554,9 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
     if res.seed_scores:
         out.say(f"evaluation {cand.source} -> {target['target']}: {len(res.seed_scores)} PPO runs score "
                 f"{_rounded(res.seed_scores, 4)} on the selection episodes; run {res.seed_kept} kept")
-    if stopped.any():
+    if stopped_at is not None:
         out.say(f"evaluation {cand.source} -> {target['target']}: PPO reached its stop return "
-                f"({econf.ppo.stop_return} over {econf.ppo.stop_episodes} episodes) after {res.train_frames} frames")
+                f"({econf.ppo.stop_return} over {econf.ppo.stop_episodes} episodes) after {stopped_at} frames")
     out.say(f"evaluation {cand.source} -> {target['target']}{near}: diff "
             f"{_rounded(causal.diff, 4 if reward else 3)} -> "
             f"{'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")
