@@ -89,11 +89,17 @@ class PPOConfig:
             A learner whose task has a success return (1 per solved
             episode) then spends its budget only until it solves the task
             that often. The test is repeated after every update, so one
-            lucky window stops the run too: read the threshold as a point
-            estimate looked at many times, not as a confidence bound. None
-            trains for the whole budget.
+            lucky window stops the run too (``stop_confirm`` asks for more):
+            read the threshold as a point estimate looked at many times, not
+            as a confidence bound. None trains for the whole budget.
         stop_episodes: finished episodes the ``stop_return`` test reads
             (read from at most the last ``stop_episodes`` updates).
+        stop_confirm: fresh windows that must reach ``stop_return`` too
+            before training stops, each the whole updates after the one
+            before until they hold ``stop_episodes`` episodes none of the
+            earlier windows held; one that misses starts the test over. A
+            policy at the threshold passes a window about as often as it
+            fails it, so a lucky one rarely passes the next as well.
     """
 
     num_envs: int = 4
@@ -115,6 +121,7 @@ class PPOConfig:
     adam_eps: float = 1e-5
     stop_return: float | None = None
     stop_episodes: int = 64
+    stop_confirm: int = 0
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "num_steps", "total_timesteps", "update_epochs",
@@ -147,6 +154,9 @@ class PPOConfig:
         if self.stop_return is not None and (isinstance(self.stop_return, bool)
                                              or not np.isfinite(self.stop_return)):
             raise ValueError(f"PPOConfig.stop_return must be a finite number or None, got {self.stop_return!r}")
+        if (not isinstance(self.stop_confirm, (int, np.integer)) or isinstance(self.stop_confirm, bool)
+                or self.stop_confirm < 0):
+            raise ValueError(f"PPOConfig.stop_confirm must be an int >= 0, got {self.stop_confirm!r}")
 
     @property
     def batch_size(self) -> int:
@@ -646,19 +656,28 @@ def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfi
     skipped["finite"] = jnp.ones((), bool)
 
     def step(c, x):
-        inner, win_r, win_n, stopped = c
+        inner, win_r, win_n, fresh_r, fresh_n, passed, stopped = c
         inner, m = jax.lax.cond(stopped, lambda: (inner, skipped), lambda: update_step(inner, x))
-        # Newest update first. Once stopped the window is never read again.
-        win_r = jnp.roll(win_r, 1).at[0].set(m["mean_return"] * m["episodes"])
-        win_n = jnp.roll(win_n, 1).at[0].set(m["episodes"])
+        r, e = m["mean_return"] * m["episodes"], m["episodes"]
+        # Newest update first. Once stopped the windows are never read again.
+        win_r = jnp.roll(win_r, 1).at[0].set(r)
+        win_n = jnp.roll(win_n, 1).at[0].set(e)
         use = (jnp.cumsum(win_n) - win_n) < k
         n, total = (win_n * use).sum(), (win_r * use).sum()
-        reached = (n >= k) & (total >= cfg.stop_return * n)
+        # passed > 0: windows reached so far; this update's episodes belong
+        # to the fresh window that has to confirm them.
+        fresh_r, fresh_n = jnp.where(passed > 0, fresh_r + r, 0.0), jnp.where(passed > 0, fresh_n + e, 0)
+        confirming = (passed > 0) & (fresh_n >= k)
+        first = (passed == 0) & (n >= k) & (total >= cfg.stop_return * n)
+        again = confirming & (fresh_r >= cfg.stop_return * fresh_n)
+        passed = jnp.where(first | again, passed + 1, jnp.where(confirming, 0, passed))
+        fresh_r, fresh_n = jnp.where(confirming, 0.0, fresh_r), jnp.where(confirming, 0, fresh_n)
         m = dict(m, stopped=stopped)
-        return (inner, win_r, win_n, stopped | reached), m
+        return (inner, win_r, win_n, fresh_r, fresh_n, passed, stopped | (passed > cfg.stop_confirm)), m
 
-    init = (carry, jnp.zeros(k, jnp.float32), jnp.zeros(k, jnp.int32), jnp.zeros((), bool))
-    (carry, _, _, _), metrics = jax.lax.scan(step, init, xs)
+    init = (carry, jnp.zeros(k, jnp.float32), jnp.zeros(k, jnp.int32), jnp.zeros((), jnp.float32),
+            jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    (carry, *_), metrics = jax.lax.scan(step, init, xs)
     ran = (~metrics["stopped"]).astype(jnp.int32)
     metrics["env_steps"] = (jnp.cumsum(ran) * cfg.batch_size).astype(jnp.int32)
     return carry, metrics
