@@ -89,17 +89,18 @@ class PPOConfig:
             A learner whose task has a success return (1 per solved
             episode) then spends its budget only until it solves the task
             that often. The test is repeated after every update, so one
-            lucky window stops the run too (``stop_confirm`` asks for more):
-            read the threshold as a point estimate looked at many times, not
-            as a confidence bound. None trains for the whole budget.
+            lucky window stops the run too (unless ``stop_windows`` asks for
+            more): read the threshold as a point estimate looked at many
+            times, not as a confidence bound. None trains for the whole
+            budget.
         stop_episodes: finished episodes the ``stop_return`` test reads
             (read from at most the last ``stop_episodes`` updates).
-        stop_confirm: fresh windows that must reach ``stop_return`` too
-            before training stops, each the whole updates after the one
-            before until they hold ``stop_episodes`` episodes none of the
-            earlier windows held; one that misses starts the test over. A
-            policy at the threshold passes a window about as often as it
-            fails it, so a lucky one rarely passes the next as well.
+        stop_windows: windows in a row that must reach ``stop_return``
+            before training stops: the first as above, each later one the
+            whole updates after the window before until they hold
+            ``stop_episodes`` episodes of their own; one that misses starts
+            the test over. A policy below the threshold that passes one
+            window by luck rarely passes the next as well.
     """
 
     num_envs: int = 4
@@ -121,7 +122,7 @@ class PPOConfig:
     adam_eps: float = 1e-5
     stop_return: float | None = None
     stop_episodes: int = 64
-    stop_confirm: int = 0
+    stop_windows: int = 1
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "num_steps", "total_timesteps", "update_epochs",
@@ -154,9 +155,9 @@ class PPOConfig:
         if self.stop_return is not None and (isinstance(self.stop_return, bool)
                                              or not np.isfinite(self.stop_return)):
             raise ValueError(f"PPOConfig.stop_return must be a finite number or None, got {self.stop_return!r}")
-        if (not isinstance(self.stop_confirm, (int, np.integer)) or isinstance(self.stop_confirm, bool)
-                or self.stop_confirm < 0):
-            raise ValueError(f"PPOConfig.stop_confirm must be an int >= 0, got {self.stop_confirm!r}")
+        if (not isinstance(self.stop_windows, (int, np.integer)) or isinstance(self.stop_windows, bool)
+                or self.stop_windows < 1):
+            raise ValueError(f"PPOConfig.stop_windows must be an int >= 1, got {self.stop_windows!r}")
 
     @property
     def batch_size(self) -> int:
@@ -673,7 +674,7 @@ def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfi
         passed = jnp.where(first | again, passed + 1, jnp.where(confirming, 0, passed))
         fresh_r, fresh_n = jnp.where(confirming, 0.0, fresh_r), jnp.where(confirming, 0, fresh_n)
         m = dict(m, stopped=stopped)
-        return (inner, win_r, win_n, fresh_r, fresh_n, passed, stopped | (passed > cfg.stop_confirm)), m
+        return (inner, win_r, win_n, fresh_r, fresh_n, passed, stopped | (passed >= cfg.stop_windows)), m
 
     init = (carry, jnp.zeros(k, jnp.float32), jnp.zeros(k, jnp.int32), jnp.zeros((), jnp.float32),
             jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), bool))

@@ -157,12 +157,14 @@ PUSHER_BLOCK_OPTIONS = EvaluationConfig(
 # target. gamma 0.995: a success can be ~100 steps of pushes away. An MLP,
 # as the block options: which block option to run next is decided by the
 # block-target offset, which the pooled mean embedding mixes with the
-# positions. No early stop (PPOConfig.stop_return): tested after every
-# update, a window of training episodes reaches a fixed success rate by luck
-# too, and the policy it stops on may score lower (RESULTS.md, 2026-12-24).
+# positions. PPO stops once its training episodes succeed 62 times in 64
+# (the fewest whose one-sided 95% Clopper-Pearson lower bound reaches the
+# loop's 0.9) in two windows in a row: tested after every update, one window
+# reaches it by luck too, on a policy that then scores 27-28 of 32.
 PUSHER_REWARD_OPTIONS = EvaluationConfig(
     learner="ppo",
-    ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=200_000, lr=1e-3, ent_coef=0.01, gamma=0.995),
+    ppo=PPOConfig(num_envs=16, num_steps=64, total_timesteps=200_000, lr=1e-3, ent_coef=0.01, gamma=0.995,
+                  stop_return=62 / 64, stop_episodes=64, stop_windows=2),
     option_env=OptionEnvConfig(switch_every=300, eps_prox=12.0, rel_scale=10.0, reward_source="extrinsic"),
     eps_causal=0.001, eval_envs=16, eval_steps=600, name="reward",
     network="mlp", mlp_hidden=(128, 128),

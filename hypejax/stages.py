@@ -555,8 +555,9 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
         out.say(f"evaluation {cand.source} -> {target['target']}: {len(res.seed_scores)} PPO runs score "
                 f"{_rounded(res.seed_scores, 4)} on the selection episodes; run {res.seed_kept} kept")
     if stopped_at is not None:
+        windows = "" if econf.ppo.stop_windows == 1 else f", {econf.ppo.stop_windows} windows in a row"
         out.say(f"evaluation {cand.source} -> {target['target']}: PPO reached its stop return "
-                f"({econf.ppo.stop_return} over {econf.ppo.stop_episodes} episodes) after {stopped_at} frames")
+                f"({econf.ppo.stop_return} over {econf.ppo.stop_episodes} episodes{windows}) after {stopped_at} frames")
     out.say(f"evaluation {cand.source} -> {target['target']}{near}: diff "
             f"{_rounded(causal.diff, 4 if reward else 3)} -> "
             f"{'confirmed' if confirmed else 'rejected'} (Eq. 8), {frames} frames")

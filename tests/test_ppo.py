@@ -300,10 +300,10 @@ STOP_BASE = PPOConfig(num_envs=4, num_steps=32, total_timesteps=4 * 32 * 12, upd
                       num_minibatches=2, lr=1e-3, anneal_lr=False)
 
 
-def _first_reached(ret, eps, target, k, confirm=0):
+def _first_reached(ret, eps, target, k, windows=1):
     """The update after which training stops: the newest whole updates
     holding >= k finished episodes first have mean return >= target, then
-    ``confirm`` fresh windows (whole updates after it, until they hold >= k
+    ``windows - 1`` fresh windows (whole updates after it, until they hold >= k
     episodes) do too; a fresh window that misses starts over (None: never)."""
     passed = fresh_n = fresh_total = 0
     for u in range(len(ret)):
@@ -319,7 +319,7 @@ def _first_reached(ret, eps, target, k, confirm=0):
                     break
                 n, total = n + eps[j], total + ret[j] * eps[j]
             passed = int(n >= k and total >= target * n)
-        if passed > confirm:
+        if passed >= windows:
             return u
     return None
 
@@ -358,24 +358,24 @@ def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
         np.testing.assert_array_equal(np.asarray(batched.metrics["stopped"][i]), np.asarray(one.metrics["stopped"]))
 
 
-def test_a_confirmed_stop_waits_for_fresh_windows_that_reach_it_too(cartpole):
+def test_stop_windows_wait_for_fresh_windows_that_reach_it_too(cartpole):
     env, params = cartpole
     net, key = ActorCritic(2, hidden=16), jax.random.PRNGKey(0)
     full = jax.jit(make_train(STOP_BASE, env, params, net))(key)
     m = jax.tree.map(np.asarray, full.metrics)
     target = float((m["mean_return"][:3] * m["episodes"][:3]).sum() / m["episodes"][:3].sum())
     once = _first_reached(m["mean_return"], m["episodes"], target, 8)
-    u = _first_reached(m["mean_return"], m["episodes"], target, 8, confirm=1)
-    # The fresh window needs updates of its own: the confirmed stop comes later.
+    u = _first_reached(m["mean_return"], m["episodes"], target, 8, windows=2)
+    # The second window needs updates of its own: the stop comes later.
     assert once is not None and u is not None and once < u < STOP_BASE.num_updates - 1
-    cfg = dataclasses.replace(STOP_BASE, stop_return=target, stop_episodes=8, stop_confirm=1)
+    cfg = dataclasses.replace(STOP_BASE, stop_return=target, stop_episodes=8, stop_windows=2)
     stop = jax.jit(make_train(cfg, env, params, net))(key)
     s = jax.tree.map(np.asarray, stop.metrics)
     np.testing.assert_allclose(s["mean_return"][: u + 1], m["mean_return"][: u + 1], rtol=1e-5)
     np.testing.assert_array_equal(s["stopped"], np.arange(STOP_BASE.num_updates) > u)
     assert int(stop.total_env_steps) == (u + 1) * STOP_BASE.batch_size
-    # A window that cannot be confirmed often enough never stops the run.
-    never = jax.jit(make_train(dataclasses.replace(cfg, stop_confirm=STOP_BASE.num_updates), env, params, net))(key)
+    # More windows in a row than the budget holds never stop the run.
+    never = jax.jit(make_train(dataclasses.replace(cfg, stop_windows=STOP_BASE.num_updates), env, params, net))(key)
     assert not np.asarray(never.metrics["stopped"]).any()
     _close(never.params, full.params)
 
@@ -446,8 +446,8 @@ def test_config_validation():
         PPOConfig(stop_return=float("nan"))
     with pytest.raises(ValueError, match="stop_episodes"):
         PPOConfig(stop_return=0.9, stop_episodes=0)
-    with pytest.raises(ValueError, match="stop_confirm"):
-        PPOConfig(stop_return=0.9, stop_confirm=-1)
+    with pytest.raises(ValueError, match="stop_windows"):
+        PPOConfig(stop_return=0.9, stop_windows=0)
 
 
 def test_bad_inputs_rejected(cartpole):
