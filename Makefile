@@ -26,7 +26,7 @@ demo: $(STAMP)
 	$(TWO_DEVICES) $(PY) -m experiments.breakout --quick --overwrite
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 tests
+	$(PY) -m pytest -q -n 2 --durations=20 tests
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow tests
