@@ -324,13 +324,19 @@ def _first_reached(ret, eps, target, k, windows=1):
     return None
 
 
-def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
+def _full_run_and_an_early_target(cartpole):
+    """(env, params, net, key, the full run, its metrics in numpy, a target
+    the run crosses early: the mean return of its first updates' episodes)."""
     env, params = cartpole
     net, key = ActorCritic(2, hidden=16), jax.random.PRNGKey(0)
     full = jax.jit(make_train(STOP_BASE, env, params, net))(key)
     m = jax.tree.map(np.asarray, full.metrics)
-    # A target the run crosses early: the mean of its first updates' episodes.
     target = float((m["mean_return"][:3] * m["episodes"][:3]).sum() / m["episodes"][:3].sum())
+    return env, params, net, key, full, m, target
+
+
+def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
+    env, params, net, key, full, m, target = _full_run_and_an_early_target(cartpole)
     u = _first_reached(m["mean_return"], m["episodes"], target, 8)
     assert u is not None and u < STOP_BASE.num_updates - 2
     cfg = dataclasses.replace(STOP_BASE, stop_return=target, stop_episodes=8)
@@ -359,11 +365,7 @@ def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
 
 
 def test_stop_windows_wait_for_fresh_windows_that_reach_it_too(cartpole):
-    env, params = cartpole
-    net, key = ActorCritic(2, hidden=16), jax.random.PRNGKey(0)
-    full = jax.jit(make_train(STOP_BASE, env, params, net))(key)
-    m = jax.tree.map(np.asarray, full.metrics)
-    target = float((m["mean_return"][:3] * m["episodes"][:3]).sum() / m["episodes"][:3].sum())
+    env, params, net, key, full, m, target = _full_run_and_an_early_target(cartpole)
     once = _first_reached(m["mean_return"], m["episodes"], target, 8)
     u = _first_reached(m["mean_return"], m["episodes"], target, 8, windows=2)
     # The second window needs updates of its own: the stop comes later.
