@@ -713,6 +713,15 @@ def clear_programs() -> None:
     _programs.cache_clear()
 
 
+def _program_config(config: EvaluationConfig, **fields: Any) -> EvaluationConfig:
+    """``config`` as :func:`_programs` sees it: the fields that only steer
+    :func:`learn_option_set` around its programs (the causal test, the retry
+    rounds, the name, the vmapped seeds) are normalised, so that configs that
+    differ only there share one compiled program instead of compiling it again."""
+    return dataclasses.replace(config, name="", seeds=1, eps_causal=0.0, causal_test=True, retry_failed=0,
+                               retry_weak=0.0, **fields)
+
+
 @functools.lru_cache(maxsize=16)
 def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") -> dict:
     """Jitted training and measuring programs of one option-MDP *shape*.
@@ -842,7 +851,7 @@ def learn_option_set(
     ladder: list[dict] = []
     seed_scores, seed_kept = (), 0
     if config.learner == "ppo":
-        progs = _programs(env, dataclasses.replace(config, name="", seeds=1), _OEnvKey(oenv))
+        progs = _programs(env, _program_config(config), _OEnvKey(oenv))
         net = progs["net"]
         zeros = jnp.zeros((oenv.obs_size,), jnp.float32)
         eval_frames = 0
@@ -869,12 +878,8 @@ def learn_option_set(
         r_random = h_random = None
         for i, rung in enumerate(rungs):
             inputs = controlled_inputs(hierarchy) if rung.inputs == "controlled" else rung.inputs
-            # Fields the programs do not read are normalised, so that equal
-            # programs are compiled once.
-            rcfg = dataclasses.replace(
-                config, name="", es_ladder=(), es_inputs=inputs, eps_causal=0.0, causal_test=True,
-                es=dataclasses.replace(config.es, hidden=rung.hidden, max_frames=rung.max_frames),
-            )
+            rcfg = _program_config(config, es_ladder=(), es_inputs=inputs,
+                                   es=dataclasses.replace(config.es, hidden=rung.hidden, max_frames=rung.max_frames))
             progs = _programs(env, rcfg, _OEnvKey(oenv))
             k_i = k_train if i == 0 else jax.random.fold_in(k_train, i)
             if config.learner in BRAX_AGENTS:

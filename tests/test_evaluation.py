@@ -140,6 +140,26 @@ def test_learn_option_set_deterministic(pusher, tiny_result):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_configs_that_differ_only_around_the_programs_share_them(pusher, tiny_result):
+    """The causal test's eps, the retry rounds, the name and the seeds do not
+    change what is compiled: such a config reuses the programs, and with no
+    head left to retry gives the same result."""
+    env, params = pusher
+    args = (jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0), GRIPPER)
+    before = ev._programs.cache_info()
+    # Without the causal test every head passes, so no retry round runs.
+    other = ev.learn_option_set(*args, dataclasses.replace(TINY, causal_test=False, eps_causal=0.5, retry_failed=2,
+                                                           name="other"))
+    after = ev._programs.cache_info()
+    assert after.misses == before.misses and after.hits == before.hits + 1
+    assert bool(np.asarray(other.causal.passed).all()) and other.ladder == ()
+    np.testing.assert_array_equal(np.asarray(other.causal.learned), np.asarray(tiny_result.causal.learned))
+    for a, b in zip(jax.tree.leaves(other.trained.params), jax.tree.leaves(tiny_result.trained.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # A field the programs read keys a program of its own.
+    assert ev._program_config(dataclasses.replace(TINY, eval_steps=17)) != ev._program_config(TINY)
+
+
 def test_scaled_multiplies_every_training_budget_and_nothing_else():
     ladder = (ev.PolicyClass("controlled", 0, 1000), ev.PolicyClass(None, 8, 3000))
     es = ev.EvaluationConfig(learner="es", es=ESConfig(max_frames=500), es_ladder=ladder)
@@ -178,44 +198,40 @@ def test_seeds_learn_independent_runs_charge_them_all_and_keep_the_best(pusher, 
         ev.EvaluationConfig(learner="es", seeds=2)
 
 
-def test_retry_failed_relearns_exactly_the_failed_heads(pusher, tiny_result):
+def test_retry_failed_relearns_exactly_the_failed_heads(pusher):
     env, params = pusher
-    failed = np.flatnonzero(~np.asarray(tiny_result.causal.passed))
-    assert failed.size  # 64 training steps: some option fails here
-    cfg = dataclasses.replace(TINY, retry_failed=1)
-    res = ev.learn_option_set(jax.random.key(0), env, params, H.hierarchy(5), pe.primitive_actions(),
-                              pe.state_slice(0), GRIPPER, cfg)
+    # 96 training steps: some option fails here, and a third of them is one PPO rollout.
+    t96 = dataclasses.replace(TINY, ppo=dataclasses.replace(TINY.ppo, total_timesteps=96))
+    args = (env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0))
+    base = ev.learn_option_set(jax.random.key(0), *args, GRIPPER, t96)
+    failed = np.flatnonzero(~np.asarray(base.causal.passed))
+    assert failed.size
+    res = ev.learn_option_set(jax.random.key(0), *args, GRIPPER, dataclasses.replace(t96, retry_failed=1))
     # The failed hypotheses alone, on their share of the budget, with the retry's key.
-    alone = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 1), env, params, H.hierarchy(5),
-                                pe.primitive_actions(), pe.state_slice(0), GRIPPER.take(failed),
-                                TINY.scaled(failed.size / 3))
+    alone = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 1), *args, GRIPPER.take(failed),
+                                t96.scaled(failed.size / 3))
     ok = np.setdiff1d(np.arange(3), failed)
-    for a, b, c in zip(jax.tree.leaves(res.trained.params), jax.tree.leaves(tiny_result.trained.params),
+    for a, b, c in zip(jax.tree.leaves(res.trained.params), jax.tree.leaves(base.trained.params),
                        jax.tree.leaves(alone.trained.params)):
         np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(b)[ok])
         np.testing.assert_array_equal(np.asarray(a)[failed], np.asarray(c))
     np.testing.assert_array_equal(np.asarray(res.causal.learned)[failed], np.asarray(alone.causal.learned))
-    np.testing.assert_array_equal(np.asarray(res.causal.passed)[ok], np.asarray(tiny_result.causal.passed)[ok])
-    assert res.frames == tiny_result.frames + alone.frames
+    np.testing.assert_array_equal(np.asarray(res.causal.passed)[ok], np.asarray(base.causal.passed)[ok])
+    assert res.frames == base.frames + alone.frames
     assert dict(res.ladder[-1])["retried"] == tuple(int(i) for i in failed)
-    # A second round retries what still fails after the first, on the round's own key
-    # (96 steps: a third of them is one PPO rollout).
-    t96 = dataclasses.replace(TINY, ppo=dataclasses.replace(TINY.ppo, total_timesteps=96))
-    args = (env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0), GRIPPER)
-    res1 = ev.learn_option_set(jax.random.key(0), *args, dataclasses.replace(t96, retry_failed=1))
-    res2 = ev.learn_option_set(jax.random.key(0), *args, dataclasses.replace(t96, retry_failed=2))
-    still = np.flatnonzero(~np.asarray(res1.causal.passed))
+    # A second round retries what still fails after the first, on the round's own key.
+    res2 = ev.learn_option_set(jax.random.key(0), *args, GRIPPER, dataclasses.replace(t96, retry_failed=2))
+    still = np.flatnonzero(~np.asarray(res.causal.passed))
     if still.size:
-        alone2 = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 2), *args[:-1], GRIPPER.take(still),
+        alone2 = ev.learn_option_set(jax.random.fold_in(jax.random.key(0), 2), *args, GRIPPER.take(still),
                                      t96.scaled(still.size / 3))
         assert len(res2.ladder) == 2 and dict(res2.ladder[1])["retried"] == tuple(int(i) for i in still)
-        assert res2.frames == res1.frames + alone2.frames
+        assert res2.frames == res.frames + alone2.frames
         np.testing.assert_array_equal(np.asarray(res2.causal.learned)[still], np.asarray(alone2.causal.learned))
     else:  # nothing left to retry: the second round does not run
-        assert len(res2.ladder) == len(res1.ladder) <= 1 and res2.frames == res1.frames
+        assert len(res2.ladder) == len(res.ladder) <= 1 and res2.frames == res.frames
     with pytest.raises(ValueError, match="retry_failed"):
         dataclasses.replace(TINY, retry_failed=-1)
-
 
 def test_weak_options_are_passing_heads_far_below_their_siblings():
     res = ev.causal_test([0.25, 0.03, 0.23, 0.01, 0.12], [0.0] * 5, 0.02)  # head 3 fails Eq. 8
