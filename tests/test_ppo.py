@@ -324,7 +324,8 @@ def _first_reached(ret, eps, target, k, windows=1):
     return None
 
 
-def _full_run_and_an_early_target(cartpole):
+@pytest.fixture(scope="module")
+def early_target(cartpole):
     """(env, params, net, key, the full run, its metrics in numpy, a target
     the run crosses early: the mean return of its first updates' episodes)."""
     env, params = cartpole
@@ -335,12 +336,13 @@ def _full_run_and_an_early_target(cartpole):
     return env, params, net, key, full, m, target
 
 
-def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
-    env, params, net, key, full, m, target = _full_run_and_an_early_target(cartpole)
+def test_stop_return_ends_training_once_the_recent_episodes_reach_it(early_target):
+    env, params, net, key, full, m, target = early_target
     u = _first_reached(m["mean_return"], m["episodes"], target, 8)
     assert u is not None and u < STOP_BASE.num_updates - 2
     cfg = dataclasses.replace(STOP_BASE, stop_return=target, stop_episodes=8)
-    stop = jax.jit(make_train(cfg, env, params, net))(key)
+    train = jax.jit(make_train(cfg, env, params, net))  # compiled once, run on three keys
+    stop = train(key)
     s = jax.tree.map(np.asarray, stop.metrics)
     # Up to the stop the run is the full one; after it nothing runs.
     for name in ("mean_return", "episodes", "total_loss", "base_steps"):
@@ -359,13 +361,13 @@ def test_stop_return_ends_training_once_the_recent_episodes_reach_it(cartpole):
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
     batched = jax.jit(jax.vmap(make_train(cfg, env, params, net)))(keys)
     for i in range(2):
-        one = jax.jit(make_train(cfg, env, params, net))(keys[i])
+        one = train(keys[i])
         _close(jax.tree.map(lambda x: x[i], batched.params), one.params)
         np.testing.assert_array_equal(np.asarray(batched.metrics["stopped"][i]), np.asarray(one.metrics["stopped"]))
 
 
-def test_stop_windows_wait_for_fresh_windows_that_reach_it_too(cartpole):
-    env, params, net, key, full, m, target = _full_run_and_an_early_target(cartpole)
+def test_stop_windows_wait_for_fresh_windows_that_reach_it_too(early_target):
+    env, params, net, key, full, m, target = early_target
     once = _first_reached(m["mean_return"], m["episodes"], target, 8)
     u = _first_reached(m["mean_return"], m["episodes"], target, 8, windows=2)
     # The second window needs updates of its own: the stop comes later.
