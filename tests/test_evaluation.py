@@ -233,6 +233,7 @@ def test_retry_failed_relearns_exactly_the_failed_heads(pusher):
     with pytest.raises(ValueError, match="retry_failed"):
         dataclasses.replace(TINY, retry_failed=-1)
 
+
 def test_weak_options_are_passing_heads_far_below_their_siblings():
     res = ev.causal_test([0.25, 0.03, 0.23, 0.01, 0.12], [0.0] * 5, 0.02)  # head 3 fails Eq. 8
     assert res.passed.tolist() == [True, True, True, False, True]
