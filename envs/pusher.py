@@ -169,11 +169,26 @@ def _on_screen(c: jax.Array, s: int) -> jax.Array:
     return jnp.all((c - s // 2 >= 0) & (c + s // 2 <= SCREEN), axis=-1)
 
 
-def _uniform_centres(key: jax.Array, rows: tuple[int, int], cols: tuple[int, int], n: int) -> jax.Array:
-    kr, kc = jax.random.split(key)
-    r = jax.random.randint(kr, (n,), rows[0], rows[1] + 1, dtype=jnp.int32)
-    c = jax.random.randint(kc, (n,), cols[0], cols[1] + 1, dtype=jnp.int32)
-    return jnp.stack([r, c], axis=-1)
+def _uniform_centres(keys: jax.Array, regions: tuple[tuple[tuple[int, int], tuple[int, int]], ...],
+                     n: int) -> jax.Array:
+    """``n`` centres drawn uniformly in each region: int32[len(keys), n, 2].
+
+    ``keys[i]`` draws in ``regions[i] = ((row lo, row hi), (col lo, col hi))``,
+    inclusive: rows with the first half of ``split(keys[i])``, cols with the
+    second. One batched ``randint`` for every draw of a step: each ``randint``
+    call compiles its own random-bits computation, which made most of the
+    env's program (and of every learner's program around it), and ``vmap``
+    over keys draws bit for bit what separate calls draw.
+    """
+    lo = jnp.array([[r[0], c[0]] for r, c in regions], jnp.int32)
+    hi = jnp.array([[r[1] + 1, c[1] + 1] for r, c in regions], jnp.int32)
+    axes = jax.vmap(jax.random.split)(keys)  # [m, 2]: rows, cols
+
+    def draw(k, a, b):
+        return jax.random.randint(k, (n,), a, b, dtype=jnp.int32)
+
+    rc = jax.vmap(jax.vmap(draw))(axes, lo, hi)  # [m, 2, n]
+    return jnp.swapaxes(rc, 1, 2)
 
 
 def _first_valid(cands: jax.Array, valid: jax.Array, fallback: jax.Array) -> jax.Array:
@@ -181,9 +196,9 @@ def _first_valid(cands: jax.Array, valid: jax.Array, fallback: jax.Array) -> jax
     return jnp.where(valid.any(), cands[idx], fallback).astype(jnp.int32)
 
 
-def _sample_block(key: jax.Array, gripper: jax.Array, target: jax.Array) -> jax.Array:
-    """A block centre in the start region overlapping neither gripper nor target."""
-    cands = _uniform_centres(key, BLOCK_ROWS, BLOCK_COLS, NUM_CANDIDATES)
+def _place_block(cands: jax.Array, gripper: jax.Array, target: jax.Array) -> jax.Array:
+    """The first of ``cands`` (int32[n, 2], drawn in the block's start region)
+    overlapping neither gripper nor target."""
     valid = ~_overlap(cands, BLOCK_SIZE, gripper, GRIPPER_SIZE) & ~_overlap(
         cands, BLOCK_SIZE, target, TARGET_SIZE
     )
@@ -196,21 +211,20 @@ def _sample_block(key: jax.Array, gripper: jax.Array, target: jax.Array) -> jax.
 
 
 def _sample_start(key: jax.Array) -> EnvState:
-    kt, kb, kg = jax.random.split(key, 3)
-    target = _uniform_centres(kt, TARGET_ROWS, TARGET_COLS, 1)[0]
-    cands = _uniform_centres(kb, BLOCK_ROWS, BLOCK_COLS, NUM_CANDIDATES)
-    valid = ~_overlap(cands, BLOCK_SIZE, target, TARGET_SIZE)
-    block = _first_valid(cands, valid, jnp.array([17, 40], jnp.int32))
-    cands = _uniform_centres(
-        kg, (GRIPPER_MIN, GRIPPER_MAX), (GRIPPER_MIN, GRIPPER_MAX), NUM_CANDIDATES
-    )
-    valid = ~_overlap(cands, GRIPPER_SIZE, block, BLOCK_SIZE) & ~_overlap(
-        cands, GRIPPER_SIZE, target, TARGET_SIZE
+    grip = ((GRIPPER_MIN, GRIPPER_MAX), (GRIPPER_MIN, GRIPPER_MAX))
+    drawn = _uniform_centres(jax.random.split(key, 3),
+                             ((TARGET_ROWS, TARGET_COLS), (BLOCK_ROWS, BLOCK_COLS), grip), NUM_CANDIDATES)
+    # The target needs one centre: the first of a draw is the draw of one.
+    target = drawn[0, 0]
+    valid = ~_overlap(drawn[1], BLOCK_SIZE, target, TARGET_SIZE)
+    block = _first_valid(drawn[1], valid, jnp.array([17, 40], jnp.int32))
+    valid = ~_overlap(drawn[2], GRIPPER_SIZE, block, BLOCK_SIZE) & ~_overlap(
+        drawn[2], GRIPPER_SIZE, target, TARGET_SIZE
     )
     # Beside the block with a 1-px gap (block cols <= 64 -> col <= 72), and
     # below every target box (rows >= 14).
     fallback = jnp.stack([jnp.maximum(block[0], 18), block[1] + 8])
-    gripper = _first_valid(cands, valid, fallback)
+    gripper = _first_valid(drawn[2], valid, fallback)
     return EnvState(gripper=gripper, block=block, target=target, time=jnp.int32(0))
 
 
@@ -246,9 +260,14 @@ class Pusher(Environment[EnvState, EnvParams]):
         contact = jnp.bool_(False)
         pushed = jnp.bool_(False)
         replaced = jnp.bool_(False)
+        # Every sub-step's re-placement candidates, drawn at once (they
+        # depend on nothing but the key; which one is used depends on the
+        # sub-step's gripper).
+        cands = _uniform_centres(jax.random.split(key, params.sub_steps),
+                                 ((BLOCK_ROWS, BLOCK_COLS),) * params.sub_steps, NUM_CANDIDATES)
         # Python-unrolled: sub_steps is static and small (3); a fori_loop
         # compiles barely faster and runs as a while loop.
-        for k in jax.random.split(key, params.sub_steps):
+        for i in range(params.sub_steps):
             active = ~contact
             g_prop = jnp.clip(g + d, GRIPPER_MIN, GRIPPER_MAX)
             moves = active & ~_overlap(g_prop, GRIPPER_SIZE, t, TARGET_SIZE)  # target blocks
@@ -257,7 +276,7 @@ class Pusher(Environment[EnvState, EnvParams]):
             b = jnp.where(push, b + d, b)
             hit = push & _overlap(b, BLOCK_SIZE, t, TARGET_SIZE)
             off = push & ~hit & ~_on_screen(b, BLOCK_SIZE)
-            b = jnp.where(off, _sample_block(k, g, t), b)
+            b = jnp.where(off, _place_block(cands[i], g, t), b)
             contact = contact | hit
             pushed = pushed | push
             replaced = replaced | off

@@ -15,10 +15,13 @@ from envs.core import EnvError, rollout
 from envs.pusher import (
     BLOCK_COLS,
     BLOCK_ROWS,
+    TARGET_COLS,
+    TARGET_ROWS,
     EnvParams,
     EnvState,
     Pusher,
     _U_MASK,
+    _uniform_centres,
 )
 
 ENV = Pusher(obs_kind="state")
@@ -173,6 +176,30 @@ def test_determinism_per_seed():
     a, b, c = run(7), run(7), run(8)
     assert_tree_equal(a, b)
     assert not np.array_equal(np.asarray(a[1]), np.asarray(c[1]))
+
+
+def test_one_batched_draw_of_centres_is_the_separate_draws():
+    # Reset and step draw all their centres in one batched randint (it
+    # compiles to one random-bits computation instead of one per draw): bit for
+    # bit what one randint per axis and key draws, and the first of n centres
+    # is the draw of one.
+    keys = jax.random.split(jax.random.key(3), 64)
+    regions = ((BLOCK_ROWS, BLOCK_COLS), (TARGET_ROWS, TARGET_COLS)) * 32
+    got = np.asarray(jax.jit(_uniform_centres, static_argnums=(1, 2))(keys, regions, 16))
+    assert got.shape == (64, 16, 2) and got.dtype == np.int32
+
+    def separate(key, rows, cols, n):
+        kr, kc = jax.random.split(key)
+        return jnp.stack([jax.random.randint(kr, (n,), rows[0], rows[1] + 1, dtype=jnp.int32),
+                          jax.random.randint(kc, (n,), cols[0], cols[1] + 1, dtype=jnp.int32)], -1)
+
+    for i, (rows, cols) in enumerate(regions[:2]):
+        want = jax.vmap(lambda k: separate(k, rows, cols, 16))(keys[i::2])
+        np.testing.assert_array_equal(got[i::2], np.asarray(want))
+        one = jax.vmap(lambda k: separate(k, rows, cols, 1))(keys[i::2])
+        np.testing.assert_array_equal(got[i::2, :1], np.asarray(one))
+    assert got[0::2, :, 0].min() >= BLOCK_ROWS[0] and got[0::2, :, 0].max() <= BLOCK_ROWS[1]
+    assert len(np.unique(got[0::2].reshape(-1, 2), axis=0)) > 400
 
 
 # ------------------------------------------------------------------ push rule
