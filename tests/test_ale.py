@@ -250,6 +250,7 @@ def test_the_paddle_hypotheses_are_its_held_speeds(env_params, ale_discovery):
     assert len(cols) == 3 and cols[0] <= -8.0 and abs(cols[1]) <= 1.0 and cols[2] >= 8.0
 
 
+@pytest.mark.slow  # a learning check: a second CMA-ES search on more ALE play (~50 s in make test)
 def test_the_ball_is_found_from_the_paddle_on_ale_frames(env_params, ale_discovery):
     """The search from the learned paddle (masked) on more random play finds
     the ball: within 2 px on >= 90% of the held-out frames where it is drawn,

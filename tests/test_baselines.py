@@ -82,6 +82,7 @@ def test_random_score_matches_direct_measurement():
     assert abs(res["score"] - direct.mean()) < 4 * se + 1e-6, (res["score"], direct.mean())
 
 
+@pytest.mark.slow  # a learning check: three CMA-ES searches of 20k frames (~45 s in make test)
 def test_base_cmaes_beats_random_on_breakout():
     cfg = bl.BaselineConfig(budget=20_000, test_games=16, test_steps=1000)  # the default learner
     # The median of three seeds: a single search can stall (seed 0 did on jax

@@ -318,6 +318,7 @@ def _with_display(frames, period=30):
     return f
 
 
+@pytest.mark.slow  # a learning check: two CMA-ES searches (~35 s in make test)
 def test_the_ball_is_found_past_a_display_that_changes_in_place():
     # Every stage sees the display: the paddle is found from the actions on
     # such frames, then the ball from it. The ball search sees the
