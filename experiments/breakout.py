@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -110,6 +111,12 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     ap.add_argument("--baselines", type=Path, default=Path("runs/baselines"), metavar="DIR",
                     help="draw the test scores of the baseline runs under DIR (experiments.baselines) on "
                          "learning_curve.png (default: runs/baselines; nothing when absent)")
+    cache = ap.add_mutually_exclusive_group()
+    cache.add_argument("--xla-cache", type=Path, default=None, metavar="DIR",
+                       help="keep the compiled XLA programs in DIR and load them from there instead of "
+                            "compiling them again, for every seed after the first and on a resume "
+                            f"(default: ${runs.XLA_CACHE_ENV}, 'none' for no cache, else ~/.cache/hypejax/xla)")
+    cache.add_argument("--no-xla-cache", action="store_true", help="compile every program (no --xla-cache)")
     ap.add_argument("--tensorboard", action="store_true",
                     help="also write TensorBoard event files of the run into OUT/tensorboard "
                          "(needs pip install 'hypejax[tensorboard]')")
@@ -138,6 +145,11 @@ def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: st
             import tensorboardX  # noqa: F401
         except ImportError:
             ap.error("--tensorboard needs tensorboardX: pip install 'hypejax[tensorboard]'")
+    if args.xla_cache is not None:
+        try:
+            args.xla_cache.expanduser().mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            ap.error(f"--xla-cache {args.xla_cache}: {e.strerror or e}")
     base = Path("runs") / f"{env_key}{'-quick' if args.quick else ''}"
     if args.seeds is None:
         out = args.out if args.out is not None else base.with_name(f"{base.name}-seed{args.seed}")
@@ -457,24 +469,38 @@ def run_seeds(args, env_key: str, method: str, config: loop.HyPEConfig, score_me
     """:func:`run_experiment` for ``--seed`` (into ``out``) or for each of
     ``--seeds`` (into ``out/seed<N>``, then ``out/seeds.md``, ``seeds.json``
     and ``seeds.png``: every seed's frames and test score, their median and
-    range). Returns the run's results, or ``{"runs": [...], **aggregate}``."""
+    range). Returns the run's results, or ``{"runs": [...], **aggregate}``.
+    Compiled programs are kept in and loaded from ``--xla-cache``
+    (:func:`hypejax.runs.compilation_cache`)."""
+    cache = None if args.no_xla_cache else (args.xla_cache or runs.default_compilation_cache())
+    if cache is not None and args.xla_cache is None:
+        try:  # the default: a home without room for it must not stop a run
+            cache.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            print(f"[{env_key}] compiling without a cache: {cache}: {e.strerror or e}", file=sys.stderr, flush=True)
+            cache = None
+    with runs.compilation_cache(cache):
+        return _run_seeds(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
+
+
+def _run_seeds(args, env_key, method, config, score_metric, test_games, test_steps, title, out) -> dict:
     if args.seeds is None:
         return run_experiment(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
-    runs = []
+    done = []
     for seed in args.seeds:
         if not args.quiet:
-            print(f"[{env_key}] seed {seed} ({len(runs) + 1} of {len(args.seeds)}) -> {out / f'seed{seed}'}",
+            print(f"[{env_key}] seed {seed} ({len(done) + 1} of {len(args.seeds)}) -> {out / f'seed{seed}'}",
                   flush=True)
         one = argparse.Namespace(**dict(vars(args), seed=seed, seeds=None))
-        runs.append(run_experiment(one, env_key, method, config, score_metric, test_games, test_steps, title,
+        done.append(run_experiment(one, env_key, method, config, score_metric, test_games, test_steps, title,
                                    out / f"seed{seed}"))
         loop.release_compiled()
-    agg = write_seed_table(out, runs, title)
+    agg = write_seed_table(out, done, title)
     if not args.quiet:
-        print(f"[{env_key}] {len(runs)} seeds: test score median {agg['score']['median']:.3f} "
+        print(f"[{env_key}] {len(done)} seeds: test score median {agg['score']['median']:.3f} "
               f"[{agg['score']['min']:.3f}, {agg['score']['max']:.3f}], frames median {agg['frames']['median']:,.0f}; "
               f"wrote {out}/seeds.md, seeds.json, seeds.png", flush=True)
-    return dict(agg, runs=runs)
+    return dict(agg, runs=done)
 
 
 def write_seed_table(out: Path, runs: list[dict], title: str) -> dict:

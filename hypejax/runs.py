@@ -16,18 +16,21 @@ Names read back from a checkpoint are confined to the run directory.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
 
 from hypejax import checkpoint
 
-__all__ = ["RunDir", "LOG_NAME", "CONFIG_NAME", "to_json", "read_log", "write_tensorboard", "platform_info"]
+__all__ = ["RunDir", "LOG_NAME", "CONFIG_NAME", "to_json", "read_log", "write_tensorboard", "platform_info",
+           "compilation_cache", "default_compilation_cache", "XLA_CACHE_ENV"]
 
 LOG_NAME = "metrics.jsonl"
 CONFIG_NAME = "config.txt"
@@ -68,6 +71,58 @@ def platform_info(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
     return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__,
             "backend": jax.default_backend(), "devices": jax.device_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "cpu": cpu, "cpu_isa": isa}
+
+
+# Where the experiments keep compiled programs unless told otherwise: a
+# directory, or "none" for no cache.
+XLA_CACHE_ENV = "HYPEJAX_XLA_CACHE"
+
+
+def default_compilation_cache() -> Path | None:
+    """The directory :func:`compilation_cache` uses by default:
+    ``$HYPEJAX_XLA_CACHE`` (``"none"``: no cache), else
+    ``$XDG_CACHE_HOME/hypejax/xla`` (``~/.cache/hypejax/xla``)."""
+    env = os.environ.get(XLA_CACHE_ENV)
+    if env is not None:
+        return None if env.strip().lower() in ("", "none") else Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "hypejax" / "xla"
+
+
+@contextlib.contextmanager
+def compilation_cache(directory: str | Path | None) -> Iterator[Path | None]:
+    """Inside the block, keep the XLA programs jax caches (those that take
+    ``jax_persistent_cache_min_compile_time_secs``, 1 s by default, or more to
+    compile) under ``directory``, and load them from there instead of
+    compiling them again (jax's persistent compilation cache); afterwards the
+    cache set before (if any) is back.
+
+    A loop compiles the same programs again for every seed of a sweep (it
+    frees them between seeds) and on a resume. The programs go into a
+    subfolder per :func:`platform_info` (jax, jaxlib, backend, CPU model and
+    widest vector ISA, ``XLA_FLAGS``), because XLA compiles for the CPU it
+    runs on. A loaded program is the one XLA compiled, so results are the
+    same with or without the cache. jax runs what it loads from there: give
+    a directory no one else can write. ``None``: no cache. Yields the
+    subfolder (None without a cache)."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    if directory is None:
+        yield None
+        return
+    info = platform_info()
+    tag = {k: info[k] for k in ("jax", "jaxlib", "backend", "xla_flags", "cpu", "cpu_isa")}
+    digest = hashlib.sha256(json.dumps(tag, sort_keys=True).encode()).hexdigest()[:12]
+    path = Path(directory).expanduser() / f"{info['backend']}-{(info['cpu_isa'] or 'isa-unknown').lower()}-{digest}"
+    path.mkdir(parents=True, exist_ok=True)
+    before = jax.config.jax_compilation_cache_dir
+    cc.set_cache_dir(str(path))
+    cc.reset_cache()  # jax opens its cache once per process, on first use
+    try:
+        yield path
+    finally:
+        cc.set_cache_dir(before)
+        cc.reset_cache()
 
 
 def to_json(o: Any) -> Any:

@@ -29,6 +29,8 @@ def pytest_configure(config):
     if not cache:
         return
     jax.config.update("jax_compilation_cache_dir", cache)
+    # The experiments' command lines keep their programs there too, not in ~/.cache.
+    os.environ["HYPEJAX_XLA_CACHE"] = cache
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

@@ -147,6 +147,8 @@ def test_resume_of_a_directory_without_a_run_is_an_error(tmp_path, capsys):
     (["--seeds", "0,0"], "repeated"),
     (["--seeds", "a"], "like 0,1,2 or 0-4"),
     (["--seed", "-1"], "must be >= 0"),
+    (["--xla-cache", "/dev/null/xla"], "--xla-cache /dev/null/xla: Not a directory"),
+    (["--xla-cache", "x", "--no-xla-cache"], "not allowed with"),
 ])
 def test_bad_command_lines_name_the_problem(tmp_path, capsys, argv, match):
     err = _exit_message(capsys, ["--quick", "--out", str(tmp_path / "x"), "--quiet", *argv])
@@ -268,7 +270,7 @@ def test_full_pusher_loop_from_pixels_reaches_the_reward_level(tmp_path):
 def test_seeds_runs_each_seed_and_writes_one_aggregate_table(tmp_path):
     out = tmp_path / "many"
     agg = pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--max-stages", "1", "--test-games", "2",
-                       "--quiet"])
+                       "--quiet", "--xla-cache", str(tmp_path / "xla")])
     assert agg["seeds"] == [0, 2] and [r["seed"] for r in agg["runs"]] == [0, 2]
     for seed in (0, 2):
         assert json.loads((out / f"seed{seed}" / "results.json").read_text())["seed"] == seed
@@ -277,6 +279,9 @@ def test_seeds_runs_each_seed_and_writes_one_aggregate_table(tmp_path):
     rows = [l for l in (out / "seeds.md").read_text().splitlines() if l.startswith("| ")]
     assert [r.split("|")[1].strip() for r in rows[1:]] == ["0", "2", "median [min, max]"]
     assert Image.open(out / "seeds.png").size[0] > 300
+    # The programs the seeds compiled are kept for the next (one subfolder for this platform).
+    (kept,) = (tmp_path / "xla").iterdir()
+    assert kept.name.startswith("cpu-") and len(list(kept.iterdir())) >= 4
     # A second call into the same directory keeps the runs unless told otherwise.
     with pytest.raises(SystemExit):
         pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--quiet"])

@@ -978,6 +978,41 @@ def test_platform_info_names_the_cpu_its_widest_vector_isa_and_the_xla_flags(tmp
     json.dumps(p)  # it goes into the decision log as it is
 
 
+
+def test_compilation_cache_loads_a_program_compiled_before_and_puts_back_the_cache_it_found(tmp_path, monkeypatch,
+                                                                                              caplog):
+    import logging
+
+    from hypejax import runs
+
+    before = jax.config.jax_compilation_cache_dir
+    min_time = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    x = jnp.arange(7 * 13, dtype=jnp.float32).reshape(7, 13)
+    try:
+        with runs.compilation_cache(tmp_path / "xla") as path:
+            assert path.parent == tmp_path / "xla" and path.name.startswith("cpu-")
+            assert jax.config.jax_compilation_cache_dir == str(path)
+            want = jax.jit(lambda a: jnp.sin(a) * 3.0 + a.sum(0))(x)
+            assert any(path.iterdir())  # the program is kept
+        assert jax.config.jax_compilation_cache_dir == before
+        caplog.set_level(logging.DEBUG, logger="jax._src.compiler")
+        with runs.compilation_cache(tmp_path / "xla") as again:
+            got = jax.jit(lambda a: jnp.sin(a) * 3.0 + a.sum(0))(x)  # another function, the same program
+        assert again == path and "cache hit" in caplog.text
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        with runs.compilation_cache(None) as none:
+            assert none is None and jax.config.jax_compilation_cache_dir == before
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
+    monkeypatch.setenv(runs.XLA_CACHE_ENV, "none")
+    assert runs.default_compilation_cache() is None
+    monkeypatch.setenv(runs.XLA_CACHE_ENV, str(tmp_path / "mine"))
+    assert runs.default_compilation_cache() == tmp_path / "mine"
+    monkeypatch.delenv(runs.XLA_CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert runs.default_compilation_cache() == tmp_path / "cache" / "hypejax" / "xla"
+
 def test_a_run_dir_holds_the_config_it_was_started_with(short):
     d, full = short
     text = (d / "config.txt").read_text()
