@@ -175,10 +175,10 @@ def _uniform_centres(keys: jax.Array, regions: tuple[tuple[tuple[int, int], tupl
 
     ``keys[i]`` draws in ``regions[i] = ((row lo, row hi), (col lo, col hi))``,
     inclusive: rows with the first half of ``split(keys[i])``, cols with the
-    second. One batched ``randint`` for every draw of a step: each ``randint``
-    call compiles its own random-bits computation, which made most of the
-    env's program (and of every learner's program around it), and ``vmap``
-    over keys draws bit for bit what separate calls draw.
+    second. One batched ``randint`` for every draw of a reset or a step: each
+    ``randint`` call compiles to a random-bits loop of its own, a program's
+    compile time grows faster than their number, and ``vmap`` over keys draws
+    bit for bit what separate calls draw.
     """
     lo = jnp.array([[r[0], c[0]] for r, c in regions], jnp.int32)
     hi = jnp.array([[r[1] + 1, c[1] + 1] for r, c in regions], jnp.int32)

@@ -115,7 +115,7 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     cache.add_argument("--xla-cache", type=Path, default=None, metavar="DIR",
                        help="keep the compiled XLA programs in DIR and load them from there instead of "
                             "compiling them again, for every seed after the first and on a resume "
-                            f"(default: ${runs.XLA_CACHE_ENV}, 'none' for no cache, else ~/.cache/hypejax/xla)")
+                            f"('none': no cache; default: ${runs.XLA_CACHE_ENV}, else ~/.cache/hypejax/xla)")
     cache.add_argument("--no-xla-cache", action="store_true", help="compile every program (no --xla-cache)")
     ap.add_argument("--tensorboard", action="store_true",
                     help="also write TensorBoard event files of the run into OUT/tensorboard "
@@ -145,6 +145,8 @@ def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: st
             import tensorboardX  # noqa: F401
         except ImportError:
             ap.error("--tensorboard needs tensorboardX: pip install 'hypejax[tensorboard]'")
+    if args.xla_cache is not None and str(args.xla_cache).lower() == "none":
+        args.xla_cache, args.no_xla_cache = None, True
     if args.xla_cache is not None:
         try:
             args.xla_cache.expanduser().mkdir(parents=True, exist_ok=True)
