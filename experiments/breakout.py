@@ -123,6 +123,30 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     return ap
 
 
+def _resolve_xla_cache(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: str) -> None:
+    """``args.xla_cache`` as the directory the run keeps its programs in (the
+    default when not given), or None with ``args.no_xla_cache`` set; an
+    explicit directory that cannot be made is an error, the default one only
+    a line: a home without room for it must not stop a run."""
+    if args.xla_cache is not None and str(args.xla_cache).lower() == "none":
+        args.xla_cache, args.no_xla_cache = None, True
+    if args.no_xla_cache:
+        return
+    given = args.xla_cache is not None
+    cache = args.xla_cache.expanduser() if given else runs.default_compilation_cache()
+    if cache is None:  # $HYPEJAX_XLA_CACHE=none
+        args.no_xla_cache = True
+        return
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        if given:
+            ap.error(f"--xla-cache {args.xla_cache}: {e.strerror or e}")
+        print(f"[{env_key}] compiling without a cache: {cache}: {e.strerror or e}", file=sys.stderr, flush=True)
+        args.no_xla_cache, cache = True, None
+    args.xla_cache = cache
+
+
 def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: str,
               config: loop.HyPEConfig) -> tuple[loop.HyPEConfig, Path]:
     """The run's config (preset, ``--set``, budget flags) and run directory,
@@ -145,13 +169,7 @@ def configure(ap: argparse.ArgumentParser, args: argparse.Namespace, env_key: st
             import tensorboardX  # noqa: F401
         except ImportError:
             ap.error("--tensorboard needs tensorboardX: pip install 'hypejax[tensorboard]'")
-    if args.xla_cache is not None and str(args.xla_cache).lower() == "none":
-        args.xla_cache, args.no_xla_cache = None, True
-    if args.xla_cache is not None:
-        try:
-            args.xla_cache.expanduser().mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            ap.error(f"--xla-cache {args.xla_cache}: {e.strerror or e}")
+    _resolve_xla_cache(ap, args, env_key)
     base = Path("runs") / f"{env_key}{'-quick' if args.quick else ''}"
     if args.seeds is None:
         out = args.out if args.out is not None else base.with_name(f"{base.name}-seed{args.seed}")
@@ -474,14 +492,7 @@ def run_seeds(args, env_key: str, method: str, config: loop.HyPEConfig, score_me
     range). Returns the run's results, or ``{"runs": [...], **aggregate}``.
     Compiled programs are kept in and loaded from ``--xla-cache``
     (:func:`hypejax.runs.compilation_cache`)."""
-    cache = None if args.no_xla_cache else (args.xla_cache or runs.default_compilation_cache())
-    if cache is not None and args.xla_cache is None:
-        try:  # the default: a home without room for it must not stop a run
-            cache.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            print(f"[{env_key}] compiling without a cache: {cache}: {e.strerror or e}", file=sys.stderr, flush=True)
-            cache = None
-    with runs.compilation_cache(cache):
+    with runs.compilation_cache(None if args.no_xla_cache else args.xla_cache):
         return _run_seeds(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
 
 

@@ -8,6 +8,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 
+from hypejax import runs  # noqa: E402
+
 _CACHE_ENV = "HYPEJAX_TEST_XLA_CACHE"
 
 
@@ -30,7 +32,7 @@ def pytest_configure(config):
         return
     jax.config.update("jax_compilation_cache_dir", cache)
     # The experiments' command lines keep their programs there too, not in ~/.cache.
-    os.environ["HYPEJAX_XLA_CACHE"] = cache
+    os.environ[runs.XLA_CACHE_ENV] = cache
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

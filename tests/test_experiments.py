@@ -16,7 +16,7 @@ from PIL import Image
 
 from experiments import breakout, pusher
 import hypejax
-from hypejax import presets
+from hypejax import presets, runs
 from tests.test_agent import check_test_score_reproduced
 
 SCHEMA = {"method": str, "env": str, "seed": int, "frames": int, "score": float, "score_metric": str, "curve": list}
@@ -155,15 +155,17 @@ def test_bad_command_lines_name_the_problem(tmp_path, capsys, argv, match):
     assert match in err, err
 
 
-
 def test_xla_cache_none_is_no_cache_and_a_directory_is_made(tmp_path):
     ap = breakout.parser(breakout.__doc__, "breakout")
     for argv, off, cache in ((["--xla-cache", "None"], True, None), (["--no-xla-cache"], True, None),
-                             (["--xla-cache", str(tmp_path / "a" / "b")], False, tmp_path / "a" / "b"), ([], False, None)):
+                             (["--xla-cache", str(tmp_path / "a" / "b")], False, tmp_path / "a" / "b"),
+                             ([], False, runs.default_compilation_cache())):
         args = ap.parse_args(["--quick", "--out", str(tmp_path / "run"), *argv])
         breakout.configure(ap, args, "breakout", presets.quick("breakout"))
         assert (args.no_xla_cache, args.xla_cache) == (off, cache)
     assert (tmp_path / "a" / "b").is_dir()
+    assert runs.default_compilation_cache() is not None  # the session's cache (conftest), not ~/.cache
+
 
 def test_results_json_is_strict_and_the_curve_says_what_each_point_is():
     assert breakout.strict_json({"a": [1.0, float("nan")], "b": float("inf"), "c": "x"}) == {"a": [1.0, None], "b": None, "c": "x"}

@@ -978,7 +978,6 @@ def test_platform_info_names_the_cpu_its_widest_vector_isa_and_the_xla_flags(tmp
     json.dumps(p)  # it goes into the decision log as it is
 
 
-
 def test_compilation_cache_loads_a_program_compiled_before_and_puts_back_the_cache_it_found(tmp_path, monkeypatch,
                                                                                               caplog):
     import logging
@@ -1012,6 +1011,7 @@ def test_compilation_cache_loads_a_program_compiled_before_and_puts_back_the_cac
     monkeypatch.delenv(runs.XLA_CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     assert runs.default_compilation_cache() == tmp_path / "cache" / "hypejax" / "xla"
+
 
 def test_a_run_dir_holds_the_config_it_was_started_with(short):
     d, full = short
