@@ -57,6 +57,14 @@ class OptionEnvConfig:
         episode of the ball option last as long as the option keeps the ball
         in play, so a CMA-ES fitness rewards not missing, and the frames it
         uses are those of the play actually experienced.
+      end_on_jump: also end the episode (``terminated``) when the level's
+        source or target, as located, moves more than this many pixels on
+        either axis in one base step (None: never). No push moves an object
+        that far; a re-placed or re-spawned object does (the pusher's block
+        pushed off the screen is put back at random). Without it, sending the
+        object off the screen is a way to earn: the option is then handed an
+        easier start, so it can prefer that to the detour it cannot find
+        (RESULTS.md, the block options beside the walls).
       hold: base-env steps one action of the level being learned is held:
         a step of this MDP runs ``hold`` base steps (fewer when the episode
         ends), its reward their sum, as frame-skip does for Atari agents.
@@ -89,6 +97,7 @@ class OptionEnvConfig:
     rel_scale: float | None = None
     reward_source: str = "target"
     end_on_life_loss: bool = False
+    end_on_jump: float | None = None
     hold: int = 1
     interrupt: bool = False
     observe_below: bool = False
@@ -96,6 +105,8 @@ class OptionEnvConfig:
     def __post_init__(self):
         if isinstance(self.hold, bool) or not isinstance(self.hold, int) or self.hold < 1:
             raise ValueError(f"hold must be an int >= 1, got {self.hold!r}")
+        if self.end_on_jump is not None and not self.end_on_jump > 0:
+            raise ValueError(f"end_on_jump must be a positive distance in pixels or None, got {self.end_on_jump!r}")
         if self.switch_every < 1:
             raise ValueError(f"switch_every must be >= 1, got {self.switch_every}")
         if self.reward_source not in ("target", "extrinsic"):
@@ -293,6 +304,11 @@ class OptionEnv(Environment):
         # The held option of the level below reached its termination set.
         ended = (rewards.terminated(below_t, locate(below.target, base_obs, prim), below.hypotheses, action)
                  if cfg.interrupt else jnp.bool_(False))
+        if cfg.end_on_jump is not None:
+            jump = jnp.max(jnp.abs(tar_tp1 - tar_t))
+            if not params.source.abstract:
+                jump = jnp.maximum(jump, jnp.max(jnp.abs(locate(params.source, base_obs, prim) - src_t)))
+            term = term | (jump > cfg.end_on_jump)
         if cfg.end_on_life_loss:
             if "life_lost" not in base_info:
                 raise ValueError(f"end_on_life_loss: {self.base_env.name} reports no info['life_lost']")

@@ -539,6 +539,36 @@ def test_end_on_life_loss_terminates_at_the_first_lost_ball():
 
 
 @needs_pusher
+def test_end_on_jump_ends_the_episode_where_the_block_is_pushed_off_and_put_back():
+    from envs.pusher import EnvState
+
+    env, base_params = envs.make("Pusher")
+    l1 = option_set(primitive_actions(), GRIPPER, GRIPPER_HYPS, TablePolicy(5, (0, 1, 2, 3, 4)), {}, 5)
+    params = OptionEnvParams(base=base_params, hierarchy=hierarchy(5, (l1,)), source=GRIPPER,
+                             target=BLOCK, hypotheses=BLOCK_HYPS)
+
+    def pushed_right(block_col, end_on_jump):
+        oenv = OptionEnv(env, params, OptionEnvConfig(switch_every=50, eps_prox=10.0, end_on_jump=end_on_jump))
+        _, s = oenv.reset(jax.random.PRNGKey(0), params)
+        bs = EnvState(gripper=jnp.array([40, block_col - 7], jnp.int32), block=jnp.array([40, block_col], jnp.int32),
+                      target=jnp.array([5, 10], jnp.int32), time=jnp.int32(0))
+        s = s.replace(base_state=bs, base_obs=env.state_obs(bs, base_params), k=jnp.int32(1))
+        # Gripper option 4 moves right: the gripper pushes the block 3 px.
+        _, s2, _, term, _, info = oenv.step(jax.random.PRNGKey(1), s, jnp.int32(4), params)
+        return bool(term), bool(info["base_info"]["replaced"]), np.asarray(s2.base_state.block)
+
+    # Beside the right edge the push takes the block off the screen: it is put back far away.
+    term, replaced, block = pushed_right(80, None)
+    assert not term and replaced and abs(int(block[1]) - 80) > 12
+    assert pushed_right(80, 12.0)[:2] == (True, True)
+    # Mid-screen the same push moves it 3 px: no jump, the episode goes on.
+    term, replaced, block = pushed_right(40, 12.0)
+    assert not term and not replaced and int(block[1]) == 43
+    with pytest.raises(ValueError, match="end_on_jump"):
+        OptionEnvConfig(end_on_jump=0.0)
+
+
+@needs_pusher
 def test_extrinsic_reward_source_rewards_the_proposed_reward_change():
     from envs.pusher import EnvState
 
