@@ -57,14 +57,15 @@ class OptionEnvConfig:
         episode of the ball option last as long as the option keeps the ball
         in play, so a CMA-ES fitness rewards not missing, and the frames it
         uses are those of the play actually experienced.
-      end_on_jump: also end the episode (``terminated``) when the level's
-        source or target, as located, moves more than this many pixels on
-        either axis in one base step (None: never). No push moves an object
-        that far; a re-placed or re-spawned object does (the pusher's block
-        pushed off the screen is put back at random). Without it, sending the
-        object off the screen is a way to earn: the option is then handed an
-        easier start, so it can prefer that to the detour it cannot find
-        (RESULTS.md, the block options beside the walls).
+      cut_on_jump: where the level's source or target, as located, moves
+        more than this many pixels on either axis in one base step, the
+        step's ``info["cut"]`` is True (None: never; no ``info["cut"]``). No
+        push moves an object that far; a re-placed or re-spawned object
+        does (the pusher's block pushed off the screen is put back at
+        random). PPO takes a cut as the end of the return (no value after
+        it) while the episode goes on: sending the object off the screen to
+        be handed an easier start then earns nothing, and success is still
+        counted over whole episodes. A held action ends at a cut.
       hold: base-env steps one action of the level being learned is held:
         a step of this MDP runs ``hold`` base steps (fewer when the episode
         ends), its reward their sum, as frame-skip does for Atari agents.
@@ -97,7 +98,7 @@ class OptionEnvConfig:
     rel_scale: float | None = None
     reward_source: str = "target"
     end_on_life_loss: bool = False
-    end_on_jump: float | None = None
+    cut_on_jump: float | None = None
     hold: int = 1
     interrupt: bool = False
     observe_below: bool = False
@@ -105,8 +106,8 @@ class OptionEnvConfig:
     def __post_init__(self):
         if isinstance(self.hold, bool) or not isinstance(self.hold, int) or self.hold < 1:
             raise ValueError(f"hold must be an int >= 1, got {self.hold!r}")
-        if self.end_on_jump is not None and not self.end_on_jump > 0:
-            raise ValueError(f"end_on_jump must be a positive distance in pixels or None, got {self.end_on_jump!r}")
+        if self.cut_on_jump is not None and not self.cut_on_jump > 0:
+            raise ValueError(f"cut_on_jump must be a positive distance in pixels or None, got {self.cut_on_jump!r}")
         if self.switch_every < 1:
             raise ValueError(f"switch_every must be >= 1, got {self.switch_every}")
         if self.reward_source not in ("target", "extrinsic"):
@@ -304,11 +305,12 @@ class OptionEnv(Environment):
         # The held option of the level below reached its termination set.
         ended = (rewards.terminated(below_t, locate(below.target, base_obs, prim), below.hypotheses, action)
                  if cfg.interrupt else jnp.bool_(False))
-        if cfg.end_on_jump is not None:
+        extra = {}
+        if cfg.cut_on_jump is not None:
             jump = jnp.max(jnp.abs(tar_tp1 - tar_t))
             if not params.source.abstract:
                 jump = jnp.maximum(jump, jnp.max(jnp.abs(locate(params.source, base_obs, prim) - src_t)))
-            term = term | (jump > cfg.end_on_jump)
+            extra["cut"] = jump > cfg.cut_on_jump
         if cfg.end_on_life_loss:
             if "life_lost" not in base_info:
                 raise ValueError(f"end_on_life_loss: {self.base_env.name} reports no info['life_lost']")
@@ -362,6 +364,7 @@ class OptionEnv(Environment):
             "primitive_action": jnp.asarray(prim, jnp.int32),
             "option_ended": ended,
             "base_info": base_info,
+            **extra,
         }
         return new_state, jnp.asarray(reward, jnp.float32), term, trunc, info
 
@@ -376,12 +379,13 @@ class OptionEnv(Environment):
 
             def more(c, k):
                 st, r, term, trunc, info = c
-                done = term | trunc | info["option_ended"]
+                done = term | trunc | info["option_ended"] | info.get("cut", False)
                 s2, r2, t2, tr2, i2 = self._step_once(k[0], k[1], st, action, params)
                 keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
                 info = {**keep(i2, info), **{n: info[n] + jnp.where(done, 0, i2[n]) for n in add},
                         "hits": info["hits"] | (~done & i2["hits"]),
-                        "option_ended": info["option_ended"] | (~done & i2["option_ended"])}
+                        "option_ended": info["option_ended"] | (~done & i2["option_ended"]),
+                        **({"cut": info["cut"] | (~done & i2["cut"])} if "cut" in info else {})}
                 return (keep(s2, st), r + jnp.where(done, 0.0, r2), term | (~done & t2),
                         trunc | (~done & tr2), info), None
 

@@ -358,7 +358,8 @@ class RolloutOutput:
 
     Arrays are ``[num_steps, num_envs, ...]``: ``obs`` (float, obs before the
     action), ``action`` int32, ``log_prob``, ``value`` V(obs), ``reward``,
-    ``terminated``/``truncated`` bool, ``final_value`` V(final_observation)
+    ``terminated``/``truncated`` bool (``terminated`` also where the env's
+    ``info["cut"]`` is set), ``final_value`` V(final_observation)
     (0 when ``bootstrap_truncation`` is off), ``advantages``, ``targets``.
     ``last_value`` is float32[num_envs]; ``runner`` the state to continue from;
     ``episode_stats`` (sums of finished episodes' returns and lengths, their
@@ -434,6 +435,11 @@ def make_rollout(
         term = term.astype(bool)
         trunc = trunc.astype(bool)
         done = term | trunc
+        # A cut (info["cut"], e.g. OptionEnvConfig.cut_on_jump) ends the
+        # return for learning, as a termination does, but the episode goes
+        # on: it is in no episode statistic and resets nothing.
+        if isinstance(info, dict) and "cut" in info:
+            term = term | info["cut"].astype(bool)
         ep_ret = ep_ret + reward
         ep_len = ep_len + 1
         # Running episode accumulators: only sums leave the step, not the

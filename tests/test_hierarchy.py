@@ -539,7 +539,7 @@ def test_end_on_life_loss_terminates_at_the_first_lost_ball():
 
 
 @needs_pusher
-def test_end_on_jump_ends_the_episode_where_the_block_is_pushed_off_and_put_back():
+def test_cut_on_jump_marks_the_step_where_the_block_is_pushed_off_and_put_back():
     from envs.pusher import EnvState
 
     env, base_params = envs.make("Pusher")
@@ -547,25 +547,31 @@ def test_end_on_jump_ends_the_episode_where_the_block_is_pushed_off_and_put_back
     params = OptionEnvParams(base=base_params, hierarchy=hierarchy(5, (l1,)), source=GRIPPER,
                              target=BLOCK, hypotheses=BLOCK_HYPS)
 
-    def pushed_right(block_col, end_on_jump):
-        oenv = OptionEnv(env, params, OptionEnvConfig(switch_every=50, eps_prox=10.0, end_on_jump=end_on_jump))
+    def pushed_right(block_col, cut_on_jump, hold=1):
+        cfg = OptionEnvConfig(switch_every=50, eps_prox=10.0, cut_on_jump=cut_on_jump, hold=hold)
+        oenv = OptionEnv(env, params, cfg)
         _, s = oenv.reset(jax.random.PRNGKey(0), params)
         bs = EnvState(gripper=jnp.array([40, block_col - 7], jnp.int32), block=jnp.array([40, block_col], jnp.int32),
                       target=jnp.array([5, 10], jnp.int32), time=jnp.int32(0))
         s = s.replace(base_state=bs, base_obs=env.state_obs(bs, base_params), k=jnp.int32(1))
-        # Gripper option 4 moves right: the gripper pushes the block 3 px.
+        # Gripper option 4 moves right: the gripper pushes the block 3 px a step.
         _, s2, _, term, _, info = oenv.step(jax.random.PRNGKey(1), s, jnp.int32(4), params)
-        return bool(term), bool(info["base_info"]["replaced"]), np.asarray(s2.base_state.block)
+        return bool(term), info, np.asarray(s2.base_state.block)
 
-    # Beside the right edge the push takes the block off the screen: it is put back far away.
-    term, replaced, block = pushed_right(80, None)
-    assert not term and replaced and abs(int(block[1]) - 80) > 12
-    assert pushed_right(80, 12.0)[:2] == (True, True)
-    # Mid-screen the same push moves it 3 px: no jump, the episode goes on.
-    term, replaced, block = pushed_right(40, 12.0)
-    assert not term and not replaced and int(block[1]) == 43
-    with pytest.raises(ValueError, match="end_on_jump"):
-        OptionEnvConfig(end_on_jump=0.0)
+    # Beside the right edge the push takes the block off the screen and it is put back far away.
+    term, info, block = pushed_right(80, None)
+    assert not term and bool(info["base_info"]["replaced"]) and abs(int(block[1]) - 80) > 12 and "cut" not in info
+    term, info, block2 = pushed_right(80, 12.0)
+    # The step is cut, the episode goes on from where the block was put back.
+    assert bool(info["cut"]) and not term and np.array_equal(block, block2)
+    # Mid-screen the same push moves it 3 px: no cut.
+    term, info, block = pushed_right(40, 12.0)
+    assert not bool(info["cut"]) and not term and int(block[1]) == 43
+    # A held action ends at the cut: 3 px then the jump, not 5 steps of pushes.
+    term, info, _ = pushed_right(77, 12.0, hold=5)
+    assert bool(info["cut"]) and int(info["env_steps"]) == 2
+    with pytest.raises(ValueError, match="cut_on_jump"):
+        OptionEnvConfig(cut_on_jump=0.0)
 
 
 @needs_pusher

@@ -293,6 +293,37 @@ def test_rollout_gae_targets_tiny_env():
     assert float(ret_sum) == pytest.approx(r[episode_of_step < 3].sum(), rel=1e-5)
 
 
+class _CutTiny(_EpisodeCountingTiny):
+    # info["cut"] on the first step of every episode.
+    def step_env(self, key, state, action, params):
+        st, r, term, trunc, _ = super().step_env(key, state, action, params)
+        return st, r, term, trunc, {"cut": st.t == 1}
+
+
+def test_a_cut_ends_the_return_but_not_the_episode():
+    cfg = PPOConfig(num_envs=2, num_steps=12, total_timesteps=24, gamma=0.9, gae_lambda=0.8)
+    net = _LinearValue()
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros(3))
+    outs = []
+    for env in (_EpisodeCountingTiny(), _CutTiny()):
+        init_runner, rollout = make_rollout(cfg, env, _TinyParams(), net)
+        outs.append(jax.jit(rollout)(jax.random.PRNGKey(2), params, init_runner(jax.random.PRNGKey(1))))
+    plain, cut = outs
+    # Same episodes (ends at steps 2, 6, 9) and statistics; the cut steps 0, 3, 7, 10 are terminal for GAE.
+    np.testing.assert_array_equal(cut.obs, plain.obs)
+    cuts = np.isin(np.arange(12), [0, 3, 7, 10])[:, None]
+    np.testing.assert_array_equal(cut.terminated, np.asarray(plain.terminated) | cuts)
+    np.testing.assert_array_equal(cut.truncated, plain.truncated)
+    for a, b in zip(cut.episode_stats, plain.episode_stats):
+        assert float(a) == float(b)
+    term, trunc = np.asarray(cut.terminated), np.asarray(cut.truncated)
+    v, r = np.asarray(cut.value), np.asarray(cut.reward)
+    vfinal = np.where(trunc, np.asarray(cut.final_value), 0.0)
+    ref_adv, _ = _gae_reference(r, v, term, trunc, vfinal, np.asarray(cut.last_value), 0.9, 0.8)
+    np.testing.assert_allclose(cut.advantages, ref_adv, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(cut.advantages, plain.advantages)
+
+
 # ------------------------------------------------------- early stop
 # A constant learning rate, so that the parameters do not depend on the
 # number of updates the budget allows (the annealed schedule does).
