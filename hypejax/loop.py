@@ -141,6 +141,13 @@ class HyPEConfig:
     ``stop_z``) of every option's return per episode is below it (returns
     that count unit rewards, e.g. successes). 0 (or >= ``score_envs``): all
     ``score_envs`` at once."""
+    score_confirm: int = 0
+    """Episodes more per option, in the same rounds, once the best option's
+    mean over ``score_envs`` episodes reaches ``reward_threshold``; the
+    decision is then the mean over all of them. A level that reaches the
+    threshold by a few lucky episodes (29 of 32 for a 0.8 success rate) is
+    told apart more often, for frames spent only where it would stop the
+    loop. 0: none."""
     score_steps: int = 2000
     """Steps per scoring episode; with ``"evaluation"`` the rate's unit."""
     score_greedy: bool = False
@@ -222,6 +229,8 @@ class HyPEConfig:
                 bad(name, "a positive int")
         if not (is_int(self.score_batch) and self.score_batch >= 0):
             bad("score_batch", "an int >= 0")
+        if not (is_int(self.score_confirm) and self.score_confirm >= 0):
+            bad("score_confirm", "an int >= 0")
         if not (is_int(self.max_retries) and self.max_retries >= 0):
             bad("max_retries", "an int >= 0")
         if not (is_int(self.remnant_retries) and self.remnant_retries >= 0):

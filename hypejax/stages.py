@@ -785,18 +785,21 @@ def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, i
     episodes (float64[num_top]) and the episodes per option that were run:
     in rounds of ``score_batch``, stopping once every option's upper bound is
     below the threshold (a decision the remaining episodes could only
-    reverse with probability < ``norm.sf(stop_z)`` per option)."""
+    reverse with probability < ``norm.sf(stop_z)`` per option); then, if the
+    best mean reaches the threshold, ``score_confirm`` episodes more."""
     cfg = ctx.config
     batch = cfg.score_batch or cfg.score_envs
-    total, n, r = np.zeros(h.num_top), 0, 0
-    while n < cfg.score_envs:
-        m = min(batch, cfg.score_envs - n)
+    total, n, r, want = np.zeros(h.num_top), 0, 0, cfg.score_envs
+    while n < want:
+        m = min(batch, want - n)
         # Round 0 uses the key itself: with score_batch 0 the episodes are those of one call, as before.
         ret = rollouts.score_options(ctx.env, ctx.env_params, key if r == 0 else jax.random.fold_in(key, r), h, m,
                                      cfg.score_steps, greedy=cfg.score_greedy)
         total, n, r = total + np.asarray(ret, np.float64) * m, n + m, r + 1
-        if n < cfg.score_envs and np.all(reward_upper_bound(total, n, cfg.stop_z) < cfg.reward_threshold):
+        if n < want and np.all(reward_upper_bound(total, n, cfg.stop_z) < cfg.reward_threshold):
             break
+        if n == cfg.score_envs and cfg.score_confirm and np.max(total / n) >= cfg.reward_threshold:
+            want = cfg.score_envs + cfg.score_confirm
     return total / n, n
 
 

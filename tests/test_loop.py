@@ -929,6 +929,26 @@ def test_sequential_scoring_stops_once_no_option_can_reach_the_threshold():
         tiny_pusher(score_batch=-1)
 
 
+def test_a_score_that_reaches_the_threshold_is_confirmed_on_more_episodes():
+    env, params = envs.make("Breakout")
+    h = hierarchy.hierarchy(env.num_actions)  # a primitive held: some blocks, not every episode the same
+
+    def score(**kw):
+        cfg = tiny_pusher(score_steps=200, **kw)
+        return stages._score(stages.Context(env, params, cfg), h, jax.random.key(3))
+
+    confirmed, n = score(score_envs=8, score_confirm=8, score_batch=4, reward_threshold=0.0)
+    plain, n16 = score(score_envs=16, score_batch=4, reward_threshold=0.0)
+    # The same rounds, so the same episodes: the decision reads all 16.
+    assert (n, n16) == (16, 16) and np.array_equal(confirmed, plain) and plain.max() > 0, plain
+    first, _ = score(score_envs=8, score_batch=4, reward_threshold=0.0)
+    assert not np.array_equal(first, plain)
+    # Below the threshold after score_envs: no more episodes.
+    assert score(score_envs=8, score_confirm=8, reward_threshold=float(first.max()) + 1e-6)[1] == 8
+    with pytest.raises(ValueError, match="score_confirm"):
+        tiny_pusher(score_confirm=-1)
+
+
 def test_random_play_is_recorded_again_with_shorter_holds_when_the_actions_reveal_nothing(tmp_path):
     # One action held for the whole recording changes nothing: the search from
     # the actions finds no object (F1 0). The loop then records random play at
