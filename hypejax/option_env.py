@@ -384,8 +384,7 @@ class OptionEnv(Environment):
                 keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(done, b, a), new, old)
                 info = {**keep(i2, info), **{n: info[n] + jnp.where(done, 0, i2[n]) for n in add},
                         "hits": info["hits"] | (~done & i2["hits"]),
-                        "option_ended": info["option_ended"] | (~done & i2["option_ended"]),
-                        **({"cut": info["cut"] | (~done & i2["cut"])} if "cut" in info else {})}
+                        "option_ended": info["option_ended"] | (~done & i2["option_ended"])}
                 return (keep(s2, st), r + jnp.where(done, 0.0, r2), term | (~done & t2),
                         trunc | (~done & tr2), info), None
 
