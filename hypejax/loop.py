@@ -92,7 +92,19 @@ class HyPEConfig:
     (none found: the highest F1), and its hold is used for every later
     recording. () = never."""
     record_frames: int = 4000
-    """Frames recorded with the learned options after each addition (join D)."""
+    """Frames recorded with the learned options after each addition (join D);
+    with ``record_chunk``, the most recorded after one."""
+    record_chunk: int = 0
+    """Record in chunks of this many frames (0: one record of
+    ``record_frames``). After a chunk the loop goes on to discovery and
+    proposal, and records the next chunk only while the evidence asks for
+    it and less than ``record_frames`` was recorded since H last grew: where
+    a proposal's largest group of interactions that did not become a
+    hypothesis (a DP-GMM cluster under ``min_count``) would reach
+    ``min_count`` by the end of that budget at the rate seen so far, or
+    where every source was tried without a new object (before a retry is
+    counted). Each chunk repeats the discovery on all of D, which from
+    pixels is a CNN search each time."""
     discovery_primitive: disc.DiscoveryConfig = disc.PADDLE_SEARCH
     """Discovery from the primitive actions."""
     discovery_object: disc.DiscoveryConfig = disc.BALL_SEARCH
@@ -227,6 +239,8 @@ class HyPEConfig:
         for name in ("random_frames", "record_frames", "score_envs", "score_steps", "frame_budget", "max_iterations"):
             if not (is_int(getattr(self, name)) and getattr(self, name) >= 1):
                 bad(name, "a positive int")
+        if not (is_int(self.record_chunk) and self.record_chunk >= 0):
+            bad("record_chunk", "an int >= 0")
         if not (is_int(self.score_batch) and self.score_batch >= 0):
             bad("score_batch", "an int >= 0")
         if not (is_int(self.score_confirm) and self.score_confirm >= 0):

@@ -272,6 +272,10 @@ PUSHER_LOOP = HyPEConfig(
     random_frames=2000,
     hold_mean=PUSHER.hold_mean,
     record_frames=100_000,
+    # In 10k chunks, as long as the evidence asks for more: the block's four
+    # push directions are all hypotheses after 30-60k frames, the reward's
+    # partner after 10k (RESULTS.md).
+    record_chunk=10_000,
     discovery_primitive=dataclasses.replace(disc.PADDLE_SEARCH, generations=40),
     discovery_object=dataclasses.replace(disc.BALL_SEARCH, generations=60),
     eps_f1_state=(0.3, 0.02),
@@ -361,7 +365,10 @@ PUSHER_PIXELS_QUICK = {
 # then paints over part of the block: each object's readout is matched to
 # its appearance within 4 px and its sprite painted over (RESULTS.md, the
 # contact diagnostic).
-PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "discovery_primitive.restart_below": 0.8,
+# One record of record_frames: in chunks, each chunk would repeat the CNN
+# searches on all of D (not measured from pixels).
+PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "record_chunk": 0,
+                 "discovery_primitive.restart_below": 0.8,
                  "discovery_object.restart_below": 0.5,
                  "discovery_primitive.match_radius": 4, "discovery_object.match_radius": 4}
 

@@ -278,6 +278,7 @@ def _cluster(
     diag["num_clusters"] = int(len(ids))
     diag["num_dropped"] = int((~keep).sum())
     diag["points_dropped"] = int(counts[~keep].sum())
+    diag["largest_dropped"] = int(counts[~keep].max()) if (~keep).any() else 0
     if not keep.any():
         return _empty(
             dim,
@@ -470,6 +471,27 @@ def propose(
         hyps = hyps.replace(means=jnp.asarray(means, jnp.float32), eps=jnp.asarray(eps, jnp.float32),
                             counts=jnp.asarray(counts, jnp.int32))
     return hyps.replace(diagnostics=tuple(sorted(diag.items())))
+
+
+def unconfirmed(hyps: Hypotheses) -> int:
+    """Correlated interactions in the largest group that did not become a
+    hypothesis: the largest cluster dropped for having fewer than
+    ``min_count`` points, or every point when there were too few to cluster
+    (0 when every cluster was kept or there was nothing to cluster)."""
+    diag = dict(hyps.diagnostics)
+    if "largest_dropped" in diag:
+        return int(diag["largest_dropped"])
+    return int(diag.get("num_points", 0)) if hyps.num == 0 else 0
+
+
+def projected_count(count: int, frames: int, more: int) -> float:
+    """The points a group of ``count`` points seen in ``frames`` frames of
+    data holds after ``more`` frames more, at the same rate."""
+    if frames <= 0:
+        raise ValueError(f"frames must be > 0, got {frames}")
+    if more < 0:
+        raise ValueError(f"more must be >= 0, got {more}")
+    return count * (frames + more) / frames
 
 
 def drop_null(hyps: Hypotheses, null_tol: float) -> Hypotheses:

@@ -112,7 +112,9 @@ class LoopState:
     mean hold in steps (0: the config's), and ``holds_tried`` the ``(hold,
     F1)`` of each random play searched for it (``retry_holds``);
     ``random_score``: the extrinsic score of the latest random play, in the
-    stop rule's units (an option must reach it too to stop the loop)."""
+    stop rule's units (an option must reach it too to stop the loop);
+    ``recorded``: frames recorded into D since H last grew or a retry began
+    (``record_chunk``)."""
 
     hierarchy: hi.Hierarchy
     objects: tuple = ()
@@ -139,6 +141,7 @@ class LoopState:
     hold_mean: float = 0.0
     holds_tried: tuple = ()
     random_score: float = 0.0
+    recorded: int = 0
     finished: bool = False
     success: bool = False
     reason: str = ""
@@ -219,12 +222,29 @@ def record_data(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, 
     """More of D, played with random top options of H; discovery restarts
     from the primitive actions (Alg. 1, Sec. III.D)."""
     cfg, out = ctx.config, Events()
-    data = rollouts.record(ctx.env, ctx.env_params, key, cfg.record_frames, s.hierarchy, s.hold(cfg))
-    s = dataclasses.replace(s, data=s.data + (data,), source=0, needs_data=False).charge("record", cfg.record_frames)
-    out.log("record", frames=cfg.record_frames, level=s.hierarchy.depth, reward_sum=float(data.reward.sum()),
-            total_data=int(sum(len(c) for c in s.data)))
-    out.say(f"recorded {cfg.record_frames} frames with the level-{s.hierarchy.depth} options")
+    n = cfg.record_frames if not cfg.record_chunk else min(cfg.record_chunk, cfg.record_frames - s.recorded)
+    data = rollouts.record(ctx.env, ctx.env_params, key, n, s.hierarchy, s.hold(cfg))
+    s = dataclasses.replace(s, data=s.data + (data,), source=0, needs_data=False,
+                            recorded=s.recorded + n).charge("record", n)
+    out.log("record", frames=n, level=s.hierarchy.depth, reward_sum=float(data.reward.sum()),
+            total_data=int(sum(len(c) for c in s.data)), recorded=s.recorded)
+    out.say(f"recorded {n} frames with the level-{s.hierarchy.depth} options"
+            + (f" ({s.recorded} of at most {cfg.record_frames} since H grew)" if cfg.record_chunk else ""))
     return s, out
+
+
+def _record_left(cfg: Any, s: LoopState) -> int:
+    """Frames a record in chunks (``record_chunk``) begun since H last grew
+    may still take; 0 when none is under way (random play is no record)."""
+    return max(cfg.record_frames - s.recorded, 0) if cfg.record_chunk and s.recorded else 0
+
+
+def _record_more(ctx: Context, s: LoopState, out: Events, why: str) -> tuple[LoopState, Events]:
+    """Another chunk of D before the search starts again from the actions."""
+    cfg = ctx.config
+    out.log("record_more", why=why, recorded=s.recorded, record_frames=cfg.record_frames)
+    out.say(f"recording another {min(cfg.record_chunk, _record_left(cfg, s))} frames: {why}")
+    return dataclasses.replace(s, candidate=None, source=0, needs_data=True), out
 
 
 def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Events]:
@@ -397,15 +417,25 @@ def propose(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Even
     if cfg.null_tol > 0 and not src_p.abstract:
         e = e & (step >= cfg.null_tol)
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-    hyps = prop.propose(None, tar, c, e, cfg.proposal_for(s.hierarchy.depth + 1), seed, valid=motion,
+    pconf = cfg.proposal_for(s.hierarchy.depth + 1)
+    hyps = prop.propose(None, tar, c, e, pconf, seed, valid=motion,
                         actions=data.actions if src_p.abstract else None)
     if cfg.null_tol > 0 and not src_p.abstract and hyps.num:
         hyps = prop.drop_null(hyps, cfg.null_tol)
+    left, group = _record_left(cfg, s), prop.unconfirmed(hyps)
+    # A group of interactions too small to be a hypothesis yet, growing at
+    # the rate seen so far, becomes one within the record budget: its option
+    # would otherwise be missing from this level for good.
+    pending = (left > 0 and group > 0
+               and prop.projected_count(group, len(data), left) >= pconf.min_count)
     out.log("proposal", source=src_name, target=cand.name, num=hyps.num, means=_rounded(hyps.means, 3),
             eps=_rounded(hyps.eps, 3), counts=np.asarray(hyps.counts).tolist(), reason=hyps.reason,
             diagnostics=dict(hyps.diagnostics))
     out.say(f"proposal {src_name} -> {cand.name}: {hyps.num} hypotheses "
             + (str(_rounded(hyps.means, 2)) if hyps.num else f"({hyps.reason})"))
+    if pending:
+        return _record_more(ctx, s, out, f"{group} interactions of {src_name} with {cand.name} in a group under "
+                            f"min_count={pconf.min_count} would reach it within the {left} frames left")
     if hyps.num:
         return dataclasses.replace(s, candidate=dataclasses.replace(cand, hypotheses=hyps)), out
     out.log("abandon", source=src_name, target=cand.name, why=f"no hypotheses: {hyps.reason}")
@@ -653,7 +683,7 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
         # Learned again for the reward level waiting above it: its hypothesis
         # does not depend on which options below recorded the data.
         return dataclasses.replace(s, candidate=s.pending, pending=None)
-    return dataclasses.replace(s, needs_data=True)
+    return dataclasses.replace(s, needs_data=True, recorded=0)
 
 
 def _clears(cfg: Any, s: LoopState, score: float) -> bool:
@@ -817,12 +847,14 @@ def _sources_exhausted(ctx: Context, s: LoopState, out: Events, why: str) -> tup
     data can turn a failed discovery or hypothesis around, so record with the
     current options and go round again (``max_retries`` times), or stop."""
     cfg = ctx.config
+    if _record_left(cfg, s) > 0:
+        return _record_more(ctx, s, out, f"every source tried without a new object ({why})")
     out.log("sources_exhausted", why=why, objects=[o.name for o in s.objects], retries=s.retries,
             max_retries=cfg.max_retries)
     if s.retries < cfg.max_retries:
         out.say(f"every source tried without a new object: recording more data (retry {s.retries + 1} of "
                 f"{cfg.max_retries})")
-        return dataclasses.replace(s, retries=s.retries + 1, needs_data=True), out
+        return dataclasses.replace(s, retries=s.retries + 1, needs_data=True, recorded=0), out
     return finish(s, out, "no source yields a new confirmed object (all sources tried after the last addition)"), out
 
 

@@ -269,6 +269,62 @@ def test_exhausted_sources_record_more_data_and_retry(tmp_path, retries):
     assert len(r.data.actions) == cfg.random_frames + retries * cfg.record_frames
 
 
+def test_a_record_in_chunks_goes_on_while_no_source_yields_an_object_then_retries(tmp_path):
+    # Every discovery fails. Random play is no record: the first miss counts
+    # a retry; that retry's record then comes in chunks of 50 until all 200
+    # frames of it are recorded, and only then is the next miss final.
+    cfg = tiny_pusher(eps_f1_state=(2.0, 2.0), max_retries=1, record_chunk=50)
+    r = loop.run("Pusher", cfg, jax.random.PRNGKey(0), run_dir=tmp_path, verbose=False)
+    names = [s["name"] for s in r.stages]
+    assert names == ["random", "discover_actions"] + ["record", "discover_actions"] * 4
+    assert [x["frames"] for x in r.log if x["event"] == "record"] == [50] * 4
+    assert [x["recorded"] for x in r.log if x["event"] == "record_more"] == [50, 100, 150]
+    assert [x["retries"] for x in r.log if x["event"] == "sources_exhausted"] == [0, 1]
+    assert r.finished and "no source" in r.reason
+    assert r.ledger["record"] == cfg.record_frames and len(r.data.actions) == cfg.random_frames + cfg.record_frames
+
+
+def _proposing(monkeypatch, cfg, largest_dropped, recorded, num=1):
+    """``stages.propose`` on D of 400 + 200 frames, a record of ``recorded``
+    frames under way, with the DP-GMM's outcome made up: ``num`` hypotheses
+    and a dropped cluster of ``largest_dropped`` points."""
+    env, params = envs.make("Pusher")
+    ctx = stages.Context(env, params, cfg)
+    h = hierarchy.hierarchy(env.num_actions)
+    d = rollouts.record(env, params, jax.random.PRNGKey(0), 600, h, 3.0)
+    hyps = prop.make_hypotheses(np.tile([[0.0, 3.0]], (num, 1)), 0.5, [20] * num).replace(
+        diagnostics=(("largest_dropped", largest_dropped), ("num_points", 20 * num + largest_dropped)))
+    monkeypatch.setattr(stages.prop, "propose", lambda *a, **k: hyps)
+    state = stages.LoopState(hierarchy=h, data=(d,), data_stages=("00_random",), recorded=recorded,
+                             candidate=stages.Candidate("object", "actions", "s0", 0.5, pe.state_slice(0)))
+    return stages.propose(ctx, state, jax.random.PRNGKey(1))
+
+
+@pytest.mark.parametrize("largest_dropped, recorded, chunk, more", [
+    (3, 200, 200, True),    # 3 points in 600 frames: 7 by 1,400, min_count 5
+    (2, 200, 200, False),   # 2 points: 4.7 by 1,400
+    (3, 1000, 200, False),  # the record is spent
+    (3, 0, 200, False),     # no record under way (random play)
+    (3, 200, 0, False),     # one record, not in chunks
+])
+def test_a_record_in_chunks_goes_on_while_a_group_under_min_count_would_reach_it(monkeypatch, largest_dropped,
+                                                                                   recorded, chunk, more):
+    cfg = tiny_pusher(record_frames=1000, record_chunk=chunk)
+    state, events = _proposing(monkeypatch, cfg, largest_dropped, recorded)
+    asked = [f for e, f in events if e == "record_more"]
+    assert bool(asked) == more
+    if more:
+        assert state.needs_data and state.candidate is None and loop.next_stage(state)[0] == "record"
+        assert asked[0]["recorded"] == recorded and f"min_count={cfg.proposal.min_count}" in asked[0]["why"]
+    else:
+        assert not state.needs_data and state.candidate.hypotheses.num == 1
+
+
+def test_record_chunk_is_validated():
+    with pytest.raises(ValueError, match="record_chunk"):
+        tiny_pusher(record_chunk=-1)
+
+
 def test_max_retries_is_validated():
     with pytest.raises(ValueError, match="max_retries"):
         tiny_pusher(max_retries=-1)

@@ -15,10 +15,12 @@ from hypejax.proposal import (
     cluster_displacements,
     correlated_displacements,
     lagged_interactions,
+    projected_count,
     propose,
     response_lag,
     propose_reward,
     reward_changepoints,
+    unconfirmed,
 )
 
 TRUE_MOTIONS = np.array([[0.0, 2.4], [0.0, -2.4], [2.4, 0.0], [-2.4, 0.0], [0.0, 0.0]])
@@ -72,6 +74,33 @@ def test_small_clusters_dropped():
     assert hyps.num == 2
     assert np.min(np.linalg.norm(means - [6.0, 6.0], axis=1)) > 3.0
     assert hyps.diag()["points_dropped"] >= 5
+
+
+def test_unconfirmed_is_the_largest_group_that_did_not_become_a_hypothesis():
+    rng = np.random.default_rng(1)
+    motions = np.array([[0.0, 2.0], [0.0, -2.0], [6.0, 6.0], [-6.0, 6.0]])
+    target, c, e = _trajectory(rng, motions, [50, 50, 9, 4], noise=0.1)
+    hyps = propose(None, target, c, e, ProposalConfig(min_count=15), seed=3)
+    assert hyps.num == 2
+    assert unconfirmed(hyps) == 9 == hyps.diag()["largest_dropped"]
+    # Every cluster kept: nothing unconfirmed.
+    target, c, e = _trajectory(rng, motions[:2], [50, 50], noise=0.1)
+    assert unconfirmed(propose(None, target, c, e, ProposalConfig(min_count=15), seed=3)) == 0
+    # Too few points to cluster: all of them; none at all: 0.
+    target = np.cumsum(np.ones((50, 2)), axis=0)
+    c, e = np.zeros(50, bool), np.ones(50, bool)
+    assert unconfirmed(propose(None, target, c, e, ProposalConfig(), seed=0)) == 0
+    c[:5] = True
+    assert unconfirmed(propose(None, target, c, e, ProposalConfig(min_count=15), seed=0)) == 5
+
+
+def test_projected_count_grows_with_the_data_at_the_rate_seen():
+    assert projected_count(6, 40_000, 60_000) == pytest.approx(15.0)
+    assert projected_count(6, 40_000, 0) == 6
+    with pytest.raises(ValueError, match="frames"):
+        projected_count(1, 0, 10)
+    with pytest.raises(ValueError, match="more"):
+        projected_count(1, 10, -1)
 
 
 def test_deterministic_per_seed():
