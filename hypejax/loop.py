@@ -147,12 +147,13 @@ class HyPEConfig:
     score_envs: int = 8
     """``stop_rule="score"``: episodes per top option (at most)."""
     score_batch: int = 0
-    """``stop_rule="score"``: score in rounds of this many episodes per option
-    and stop early once no option can reach the threshold: the one-sided
-    Poisson upper bound (:func:`~hypejax.stages.reward_upper_bound`,
-    ``stop_z``) of every option's return per episode is below it (returns
-    that count unit rewards, e.g. successes). 0 (or >= ``score_envs``): all
-    ``score_envs`` at once."""
+    """``stop_rule="score"``: score in rounds of this many episodes per option;
+    an option leaves the rounds (and costs no more frames) once it cannot
+    reach the threshold: the one-sided Poisson upper bound
+    (:func:`~hypejax.stages.reward_upper_bound`, ``stop_z``) of its return
+    per episode is below it (returns that count unit rewards, e.g.
+    successes); the rounds end when none is left. 0 (or >= ``score_envs``):
+    all ``score_envs`` at once."""
     score_confirm: int = 0
     """Episodes more per option, in the same rounds, once the best option's
     mean over ``score_envs`` episodes reaches ``reward_threshold``; the

@@ -293,8 +293,10 @@ PUSHER_LOOP = HyPEConfig(
     reward_threshold=0.9,
     score_envs=32,
     # Options that cannot succeed (the gripper's, most of the block's) are
-    # told apart from a 0.9 one after 8 episodes, not 32.
-    score_batch=8,
+    # told apart from a 0.9 one after 4 episodes, not 32: with no success in
+    # n the upper bound is 3.0 / n, below 0.9 from n = 4; each leaves the
+    # scoring rounds then, and the rest go on.
+    score_batch=4,
     score_steps=300,
     frame_budget=5_000_000,
     # gripper, block, reward level twice; block again and the reward level

@@ -38,6 +38,7 @@ from hypejax import interactions as ia
 from hypejax import perception as pe
 from hypejax import proposal as prop
 from hypejax import rollouts
+from hypejax.networks import OptionSetPolicy
 
 __all__ = ["LoopState", "LearnedObject", "Candidate", "Level", "Context", "Events", "Stage", "random_data",
            "record_data", "discover", "propose", "propose_reward", "evaluate", "finish", "reward_lower_bound",
@@ -653,15 +654,17 @@ def _add_level(ctx: Context, s: LoopState, out: Events, res: Any, lvl: Level, ke
         bound = reward_lower_bound(ext, steps, cfg.stop_z) * cfg.score_steps
         score_frames = 0
     else:
-        sc, episodes = _score(ctx, s.hierarchy, jax.random.fold_in(key, 1))
-        bound, score_frames = sc, s.hierarchy.num_top * episodes * cfg.score_steps
+        sc, per_option, score_frames = _score(ctx, s.hierarchy, jax.random.fold_in(key, 1))
+        bound, episodes = sc, int(per_option[np.argmax(sc)])
         s = s.charge("score", score_frames)
     best, best_bound = float(sc.max()), float(np.max(bound))
     s = dataclasses.replace(s, curve=s.curve + ((s.frames, best),))
     level = s.hierarchy.depth
     out.log("added", object=lvl.name, kind=lvl.kind, level=level, num_options=oset.num_options,
             extrinsic_per_option=_rounded(sc, 4), best=best, threshold=cfg.reward_threshold,
-            score_frames=score_frames, **({"score_episodes": episodes} if cfg.stop_rule == "score" else {}),
+            score_frames=score_frames,
+            **({"score_episodes": episodes, "score_episodes_per_option": per_option.tolist()}
+               if cfg.stop_rule == "score" else {}),
             stop_rule=cfg.stop_rule, lower_bound_per_option=_rounded(bound, 4), random_score=s.random_score)
     out.say(f"added level {level} ({lvl.name}, {oset.num_options} options); extrinsic score per option "
             f"{_rounded(sc, 2)} (lower bound {_rounded(bound, 2)}) vs threshold {cfg.reward_threshold}")
@@ -710,8 +713,8 @@ def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: i
     one = h.levels[-1]
     if one.num_options > 1:
         h = hi.hierarchy(h.num_primitives, tuple(h.levels[:-1]) + (hi.subset(one, [option]),))
-    ret, episodes = _score(ctx, h, key)
-    frames = episodes * cfg.score_steps
+    ret, per_option, frames = _score(ctx, h, key)
+    episodes = int(per_option[0])
     s = s.charge("score", frames)
     held = float(ret[0])
     ok = _clears(cfg, s, held)
@@ -810,27 +813,46 @@ def _restore_kept(s: LoopState, out: Events) -> LoopState:
                                candidate=None, pending=None, curve=curve)
 
 
-def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, int]:
-    """Each top option's mean extrinsic return over up to ``score_envs``
-    episodes (float64[num_top]) and the episodes per option that were run:
-    in rounds of ``score_batch``, stopping once every option's upper bound is
-    below the threshold (a decision the remaining episodes could only
-    reverse with probability < ``norm.sf(stop_z)`` per option); then, if the
-    best mean reaches the threshold, ``score_confirm`` episodes more."""
+def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, np.ndarray, int]:
+    """Each top option's mean extrinsic return (float64[num_top]), the
+    episodes it was scored on (int64[num_top]) and the frames used: in
+    rounds of ``score_batch`` episodes, an option leaves the rounds once its
+    upper bound is below the threshold (a decision its remaining episodes
+    could only reverse with probability < ``norm.sf(stop_z)``) and the rest
+    go on to ``score_envs``; then, if the best mean reaches the threshold,
+    the options still in get ``score_confirm`` episodes more. An option
+    that has left costs no more frames where the top level's heads can be
+    scored apart (an ``OptionSetPolicy``; else every option keeps running,
+    its episodes unread)."""
     cfg = ctx.config
     batch = cfg.score_batch or cfg.score_envs
-    total, n, r, want = np.zeros(h.num_top), 0, 0, cfg.score_envs
-    while n < want:
-        m = min(batch, want - n)
+    k = h.num_top
+    total, n, alive = np.zeros(k), np.zeros(k, np.int64), np.ones(k, bool)
+    r, want, frames = 0, cfg.score_envs, 0
+    while alive.any() and (done := int(n[alive].max())) < want:
+        m = min(batch, want - done)
+        sub = h if alive.all() else _top_options(h, alive)
         # Round 0 uses the key itself: with score_batch 0 the episodes are those of one call, as before.
-        ret = rollouts.score_options(ctx.env, ctx.env_params, key if r == 0 else jax.random.fold_in(key, r), h, m,
-                                     cfg.score_steps, greedy=cfg.score_greedy)
-        total, n, r = total + np.asarray(ret, np.float64) * m, n + m, r + 1
-        if n < want and np.all(reward_upper_bound(total, n, cfg.stop_z) < cfg.reward_threshold):
-            break
-        if n == cfg.score_envs and cfg.score_confirm and np.max(total / n) >= cfg.reward_threshold:
+        ret = np.asarray(rollouts.score_options(ctx.env, ctx.env_params, key if r == 0 else jax.random.fold_in(key, r),
+                                                h if sub is None else sub, m, cfg.score_steps,
+                                                greedy=cfg.score_greedy), np.float64)
+        frames += (sub.num_top if sub is not None else k) * m * cfg.score_steps
+        total[alive] += (ret if sub is not None else ret[alive]) * m
+        n[alive] += m
+        r += 1
+        alive &= ~((n < want) & (reward_upper_bound(total, n, cfg.stop_z) < cfg.reward_threshold))
+        if done + m == cfg.score_envs and cfg.score_confirm and np.max(total / n) >= cfg.reward_threshold:
             want = cfg.score_envs + cfg.score_confirm
-    return total / n, n
+    return total / n, n, frames
+
+
+def _top_options(h: hi.Hierarchy, keep: np.ndarray) -> hi.Hierarchy | None:
+    """``h`` with only the top options ``keep`` (bool[num_top]), or None
+    where its top level cannot be sliced (the primitives, or a policy that is
+    not an ``OptionSetPolicy``)."""
+    if not h.levels or not isinstance(h.levels[-1].policy, OptionSetPolicy):
+        return None
+    return hi.hierarchy(h.num_primitives, tuple(h.levels[:-1]) + (hi.subset(h.levels[-1], keep),))
 
 
 def _next_source(ctx: Context, s: LoopState, out: Events, why: str) -> tuple[LoopState, Events]:

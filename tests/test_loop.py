@@ -23,7 +23,7 @@ from hypejax import discovery as disc
 from hypejax import extractors as ex
 from hypejax import evaluation as ev
 from hypejax import perception as pe
-from hypejax import hierarchy, rollouts
+from hypejax import hierarchy, networks, rollouts
 
 
 def tiny_pusher(**kw) -> loop.HyPEConfig:
@@ -976,13 +976,41 @@ def test_sequential_scoring_stops_once_no_option_can_reach_the_threshold():
         cfg = tiny_pusher(score_envs=16, score_steps=32, **kw)
         return stages._score(stages.Context(env, params, cfg), h, jax.random.key(0))
 
-    sc, n = score(score_batch=4, reward_threshold=0.9)
-    assert n == 4 and sc.shape == (env.num_actions,) and np.all(sc == 0)  # 0/4: bound 0.75 < 0.9
-    assert score(score_batch=4, reward_threshold=0.5)[1] == 8              # 0/4: 0.75; 0/8: 0.37
-    assert score(score_batch=0, reward_threshold=0.9)[1] == 16
-    assert score(score_batch=64, reward_threshold=0.9)[1] == 16  # a batch beyond score_envs: all at once
+    sc, n, frames = score(score_batch=4, reward_threshold=0.9)
+    assert np.all(n == 4) and sc.shape == (env.num_actions,) and np.all(sc == 0)  # 0/4: bound 0.75 < 0.9
+    assert frames == env.num_actions * 4 * 32
+    assert np.all(score(score_batch=4, reward_threshold=0.5)[1] == 8)              # 0/4: 0.75; 0/8: 0.37
+    assert np.all(score(score_batch=0, reward_threshold=0.9)[1] == 16)
+    assert np.all(score(score_batch=64, reward_threshold=0.9)[1] == 16)  # a batch beyond score_envs: all at once
     with pytest.raises(ValueError, match="score_batch"):
         tiny_pusher(score_batch=-1)
+
+
+@pytest.mark.parametrize("confirm", [0, 8])
+def test_an_option_that_cannot_reach_the_threshold_leaves_the_scoring_rounds(monkeypatch, confirm):
+    # Three heads whose episodes return 0, 1, 0 (the scorer made up; a head is
+    # told by its hypothesis): heads 0 and 2 are bounded below 0.9 after one
+    # round of 4 (0.75) and cost nothing after it; head 1 goes on to 16 (and
+    # its confirmation).
+    env, params = envs.make("Pusher")
+    pol = networks.OptionSetPolicy(3, networks.MLPPolicy(5, (4,)))
+    top = hierarchy.option_set(pe.primitive_actions(), pe.state_slice(0),
+                               prop.make_hypotheses([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], 0.5), pol, {}, 5)
+    h = hierarchy.hierarchy(env.num_actions, (top,))
+    rates, calls = np.array([0.0, 1.0, 0.0]), []
+
+    def fake(env_, params_, key, sub, m, steps, greedy=False):
+        heads = np.asarray(sub.levels[-1].hypotheses.means)[:, 0].astype(int)
+        calls.append((heads.tolist(), m))
+        return rates[heads]
+
+    monkeypatch.setattr(stages.rollouts, "score_options", fake)
+    cfg = tiny_pusher(score_envs=16, score_batch=4, score_steps=32, reward_threshold=0.9, score_confirm=confirm)
+    sc, n, frames = stages._score(stages.Context(env, params, cfg), h, jax.random.key(0))
+    later = 3 + confirm // 4
+    assert calls == [([0, 1, 2], 4)] + [([1], 4)] * later
+    assert n.tolist() == [4, 16 + confirm, 4] and sc.tolist() == [0.0, 1.0, 0.0]
+    assert frames == (3 * 4 + later * 4) * 32
 
 
 def test_a_score_that_reaches_the_threshold_is_confirmed_on_more_episodes():
@@ -993,14 +1021,14 @@ def test_a_score_that_reaches_the_threshold_is_confirmed_on_more_episodes():
         cfg = tiny_pusher(score_steps=200, **kw)
         return stages._score(stages.Context(env, params, cfg), h, jax.random.key(3))
 
-    confirmed, n = score(score_envs=8, score_confirm=8, score_batch=4, reward_threshold=0.0)
-    plain, n16 = score(score_envs=16, score_batch=4, reward_threshold=0.0)
+    confirmed, n, _ = score(score_envs=8, score_confirm=8, score_batch=4, reward_threshold=0.0)
+    plain, n16, _ = score(score_envs=16, score_batch=4, reward_threshold=0.0)
     # The same rounds, so the same episodes: the decision reads all 16.
-    assert (n, n16) == (16, 16) and np.array_equal(confirmed, plain) and plain.max() > 0, plain
-    first, _ = score(score_envs=8, score_batch=4, reward_threshold=0.0)
+    assert np.all(n == 16) and np.all(n16 == 16) and np.array_equal(confirmed, plain) and plain.max() > 0, plain
+    first, _, _ = score(score_envs=8, score_batch=4, reward_threshold=0.0)
     assert not np.array_equal(first, plain)
     # Below the threshold after score_envs: no more episodes.
-    assert score(score_envs=8, score_confirm=8, reward_threshold=float(first.max()) + 1e-6)[1] == 8
+    assert np.all(score(score_envs=8, score_confirm=8, reward_threshold=float(first.max()) + 1e-6)[1] == 8)
     with pytest.raises(ValueError, match="score_confirm"):
         tiny_pusher(score_confirm=-1)
 
