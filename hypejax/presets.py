@@ -289,14 +289,20 @@ PUSHER_LOOP = HyPEConfig(
     null_tol=PUSHER.null_tol,
     reward_evaluation=PUSHER_REWARD_OPTIONS,
     # Success rate: the paper's 90-95%. A single block option held throughout
-    # ("push up") already succeeds in ~60% of episodes.
-    reward_threshold=0.9,
+    # ("push up") already succeeds in ~60% of episodes. The loop aims at 0.95:
+    # stopped at 0.9 on 64 scoring episodes, a level whose rate is ~0.88
+    # stops about a third of the time and then tests below 0.9 (RESULTS.md).
+    reward_threshold=0.95,
     score_envs=32,
     # Options that cannot succeed (the gripper's, most of the block's) are
     # told apart from a 0.9 one after 4 episodes, not 32: with no success in
     # n the upper bound is 3.0 / n, below 0.9 from n = 4; each leaves the
     # scoring rounds then, and the rest go on.
     score_batch=4,
+    # A score that reaches 0.9 on 32 episodes is read on 64 before the loop
+    # stops on it: of the seeds that stopped on 29-30 of 32, several tested
+    # at 0.82-0.87 (RESULTS.md).
+    score_confirm=32,
     score_steps=300,
     frame_budget=5_000_000,
     # gripper, block, reward level twice; block again and the reward level
@@ -368,8 +374,9 @@ PUSHER_PIXELS_QUICK = {
 # its appearance within 4 px and its sprite painted over (RESULTS.md, the
 # contact diagnostic).
 # One record of record_frames: in chunks, each chunk would repeat the CNN
-# searches on all of D (not measured from pixels).
-PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "record_chunk": 0,
+# searches on all of D. The stop score of the pixel tables, 0.9: neither
+# change was measured from pixels.
+PUSHER_PIXELS = {"env_name": "Pusher-pixels", "perception": "pixels", "record_chunk": 0, "reward_threshold": 0.9,
                  "discovery_primitive.restart_below": 0.8,
                  "discovery_object.restart_below": 0.5,
                  "discovery_primitive.match_radius": 4, "discovery_object.match_radius": 4}
