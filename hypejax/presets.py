@@ -336,7 +336,10 @@ PUSHER_LOOP = HyPEConfig(
 # held throughout ("push up") already ends the loop.
 PUSHER_LOOP_QUICK = {
     "random_frames": 1000,
+    # One record: in 10k chunks (30k for the block, 10k for the reward) seed
+    # 0's reward level over its 200k-step block options failed Eq. (8).
     "record_frames": 30_000,
+    "record_chunk": 0,
     "discovery_primitive.generations": 20,
     "discovery_object.generations": 20,
     "proposal.0.min_count": 10,
