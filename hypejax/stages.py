@@ -710,9 +710,8 @@ def _confirm_stop(ctx: Context, s: LoopState, out: Events, lvl: Level, option: i
     never hits the ball alone can clear the bound (RESULTS.md, ALE)."""
     cfg = ctx.config
     h = s.hierarchy
-    one = h.levels[-1]
-    if one.num_options > 1:
-        h = hi.hierarchy(h.num_primitives, tuple(h.levels[:-1]) + (hi.subset(one, [option]),))
+    if h.levels[-1].num_options > 1:
+        h = _top_options(h, [option])
     ret, per_option, frames = _score(ctx, h, key)
     episodes = int(per_option[0])
     s = s.charge("score", frames)
@@ -827,17 +826,18 @@ def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, n
     cfg = ctx.config
     batch = cfg.score_batch or cfg.score_envs
     k = h.num_top
+    sliceable = bool(h.levels) and isinstance(h.levels[-1].policy, OptionSetPolicy)
     total, n, alive = np.zeros(k), np.zeros(k, np.int64), np.ones(k, bool)
     r, want, frames = 0, cfg.score_envs, 0
     while alive.any() and (done := int(n[alive].max())) < want:
         m = min(batch, want - done)
-        sub = h if alive.all() else _top_options(h, alive)
+        run = alive if sliceable else np.ones(k, bool)  # the options that play this round
         # Round 0 uses the key itself: with score_batch 0 the episodes are those of one call, as before.
         ret = np.asarray(rollouts.score_options(ctx.env, ctx.env_params, key if r == 0 else jax.random.fold_in(key, r),
-                                                h if sub is None else sub, m, cfg.score_steps,
+                                                h if run.all() else _top_options(h, run), m, cfg.score_steps,
                                                 greedy=cfg.score_greedy), np.float64)
-        frames += (sub.num_top if sub is not None else k) * m * cfg.score_steps
-        total[alive] += (ret if sub is not None else ret[alive]) * m
+        frames += int(run.sum()) * m * cfg.score_steps
+        total[alive] += ret[alive[run]] * m
         n[alive] += m
         r += 1
         alive &= ~((n < want) & (reward_upper_bound(total, n, cfg.stop_z) < cfg.reward_threshold))
@@ -846,12 +846,9 @@ def _score(ctx: Context, h: hi.Hierarchy, key: jax.Array) -> tuple[np.ndarray, n
     return total / n, n, frames
 
 
-def _top_options(h: hi.Hierarchy, keep: np.ndarray) -> hi.Hierarchy | None:
-    """``h`` with only the top options ``keep`` (bool[num_top]), or None
-    where its top level cannot be sliced (the primitives, or a policy that is
-    not an ``OptionSetPolicy``)."""
-    if not h.levels or not isinstance(h.levels[-1].policy, OptionSetPolicy):
-        return None
+def _top_options(h: hi.Hierarchy, keep: Any) -> hi.Hierarchy:
+    """``h`` with only the top options ``keep`` (bool[num_top] or indices;
+    its top level's policy an ``OptionSetPolicy``, :func:`hierarchy.subset`)."""
     return hi.hierarchy(h.num_primitives, tuple(h.levels[:-1]) + (hi.subset(h.levels[-1], keep),))
 
 
