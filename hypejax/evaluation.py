@@ -249,6 +249,15 @@ class EvaluationConfig:
         test carries no selection bias. Every run's training and selection
         steps are charged. For an option set whose PPO runs end far apart
         from key to key; 1 = a single run.
+      race: with ``seeds`` > 1 and ``ppo.stop_return``, the runs race to the
+        stop test: all of them stop after the first update at which any
+        passes it (``make_train``'s ``race_axis``), and the first to pass is
+        kept without selection episodes (the lowest index where several
+        pass at once). Where none passes within the budget, the best on the
+        selection episodes is kept, as without ``race``. N runs cost N times
+        the winner's steps: for a learner whose run either reaches its stop
+        or stays below it for the whole budget, one run's miss is then
+        covered in the same steps instead of a second try afterwards.
       name: label of the option set (error messages, reports).
     """
 
@@ -274,6 +283,7 @@ class EvaluationConfig:
     duration: int = 1
     interrupt: bool = False
     seeds: int = 1
+    race: bool = False
     name: str = "options"
 
     def __post_init__(self):
@@ -312,6 +322,12 @@ class EvaluationConfig:
         if self.seeds > 1 and self.learner != "ppo":
             raise ValueError(f"EvaluationConfig.seeds > 1 runs PPO several times in one vmapped program; "
                              f"learner {self.learner!r} does not (got seeds={self.seeds})")
+        if not isinstance(self.race, (bool, np.bool_)):
+            raise TypeError(f"EvaluationConfig.race must be a bool, got {self.race!r}")
+        if self.race and (self.seeds < 2 or self.learner != "ppo" or self.ppo.stop_return is None):
+            raise ValueError("EvaluationConfig.race races PPO runs to ppo.stop_return: it needs learner 'ppo', "
+                             f"seeds >= 2 and ppo.stop_return set (got learner={self.learner!r}, "
+                             f"seeds={self.seeds}, stop_return={self.ppo.stop_return!r})")
         if not (isinstance(self.mlp_hidden, tuple) and all(
                 isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in self.mlp_hidden)):
             raise ValueError(f"EvaluationConfig.mlp_hidden must be a tuple of layer widths >= 1, got "
@@ -557,6 +573,9 @@ class EvaluationResult:
       selection score (mean reward per env step over the K heads); ``()``
       for a single run.
     seed_kept: static int, the index of the run kept (its highest score).
+    seed_won: static bool, ``EvaluationConfig.race`` with a winner: then
+      ``seed_scores`` holds the update at which each run passed the stop
+      test (-1: it did not) and ``seed_kept`` is the first to pass.
     """
 
     option_set: Any
@@ -577,6 +596,7 @@ class EvaluationResult:
     ladder: tuple = struct.field(pytree_node=False, default=())
     seed_scores: tuple = struct.field(pytree_node=False, default=())
     seed_kept: int = struct.field(pytree_node=False, default=0)
+    seed_won: bool = struct.field(pytree_node=False, default=False)
 
     def summary(self) -> dict[str, Any]:
         """Host-side dict of the figures (lists of floats)."""
@@ -718,8 +738,8 @@ def _program_config(config: EvaluationConfig, **fields: Any) -> EvaluationConfig
     :func:`learn_option_set` around its programs (the causal test, the retry
     rounds, the name, the vmapped seeds) are normalised, so that configs that
     differ only there share one compiled program instead of compiling it again."""
-    return dataclasses.replace(config, name="", seeds=1, eps_causal=0.0, causal_test=True, retry_failed=0,
-                               retry_weak=0.0, **fields)
+    return dataclasses.replace(config, name="", seeds=1, race=False, eps_causal=0.0, causal_test=True,
+                               retry_failed=0, retry_weak=0.0, **fields)
 
 
 @functools.lru_cache(maxsize=16)
@@ -744,6 +764,12 @@ def _programs(env: Environment, config: EvaluationConfig, oenv_key: "_OEnvKey") 
         progs["train"] = jax.jit(ppo)
         # EvaluationConfig.seeds: independent runs in one program (compiled on first use).
         progs["train_seeds"] = jax.jit(jax.vmap(ppo, in_axes=(0, None, 0)))
+        if config.ppo.stop_return is not None:
+            # EvaluationConfig.race: the same runs, all stopped by the first to pass.
+            def race(key, oparams, init_params):
+                return make_train(config.ppo, oenv, oparams, net, race_axis="race")(key, None, init_params)
+
+            progs["train_race"] = jax.jit(jax.vmap(race, in_axes=(0, None, 0), axis_name="race"))
     else:
         net = OptionSetPolicy(num_options=K, policy=ESOptionMLP(num_actions=A, hidden=config.es.hidden,
                                                                   inputs=config.es_inputs))
@@ -849,7 +875,7 @@ def learn_option_set(
     # learners' holds are charged whole (an upper bound).
     hold = config.duration
     ladder: list[dict] = []
-    seed_scores, seed_kept = (), 0
+    seed_scores, seed_kept, seed_won = (), 0, False
     if config.learner == "ppo":
         progs = _programs(env, _program_config(config), _OEnvKey(oenv))
         net = progs["net"]
@@ -865,7 +891,7 @@ def learn_option_set(
             params, metrics = out.params, out.metrics
             train_frames = int(np.asarray(metrics["base_steps"], np.int64).sum())
         else:
-            params, metrics, train_frames, eval_frames, seed_scores, seed_kept = _best_of_seeds(
+            params, metrics, train_frames, eval_frames, seed_scores, seed_kept, seed_won = _best_of_seeds(
                 progs, net, k_train, oparams, init_params, zeros, config)
         r_learned, h_learned, x_learned, n_learned, c_learned = progs["measure"](
             k_eval, oparams, params, jnp.bool_(False))
@@ -955,16 +981,19 @@ def learn_option_set(
         frames=int(train_frames + eval_frames), train_frames=int(train_frames),
         eval_frames=int(eval_frames), wall_time=time.perf_counter() - t0,
         reason=reason, name=config.name, ladder=tuple(ladder),
-        seed_scores=seed_scores, seed_kept=seed_kept,
+        seed_scores=seed_scores, seed_kept=seed_kept, seed_won=seed_won,
     )
 
 
 def _best_of_seeds(progs: dict, net: Any, key: jax.Array, oparams: Any, init_params: Any, zeros: jax.Array,
-                   config: EvaluationConfig) -> tuple[Any, dict, int, int, tuple, int]:
+                   config: EvaluationConfig) -> tuple[Any, dict, int, int, tuple, int, bool]:
     """``config.seeds`` PPO runs in one vmapped program; the one whose heads
-    earn the highest mean reward per env step on shared selection episodes.
+    earn the highest mean reward per env step on shared selection episodes
+    (``config.race``: the first to pass the stop test, where one does).
     Returns its (params, metrics), the training steps of all runs, the
-    selection steps of all runs, every run's score and the kept index."""
+    selection steps of all runs, every run's score (``race`` with a winner:
+    the update at which each run passed the stop test, -1 for none), the
+    kept index and whether a race winner was kept."""
     n = config.seeds
     k_runs, k_sel = jax.random.split(key)
     pairs = jax.vmap(jax.random.split)(jax.random.split(k_runs, n))  # [n, 2]: (train, init) per run
@@ -974,15 +1003,23 @@ def _best_of_seeds(progs: dict, net: Any, key: jax.Array, oparams: Any, init_par
     else:
         # A warm start: every run starts from the same parameters, on its own key.
         inits = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), init_params)
-    out = progs["train_seeds"](k_train, oparams, inits)
+    out = progs["train_race" if config.race else "train_seeds"](k_train, oparams, inits)
     check_finite(out, f"option set {config.name!r} (PPO, {n} seeds)")
+    train_frames = int(np.asarray(out.metrics["base_steps"], np.int64).sum())
+    if config.race:
+        won = np.asarray(out.metrics["won"])  # [n, updates]
+        if won.any():
+            at = np.where(won.any(axis=1), won.argmax(axis=1), -1)
+            best = int(np.flatnonzero(at >= 0)[0])
+            pick = lambda x: x[best]
+            return (jax.tree.map(pick, out.params), jax.tree.map(pick, out.metrics), train_frames, 0,
+                    tuple(float(a) for a in at), best, True)
     r_sel, _, _, n_sel, _ = progs["measure_seeds"](k_sel, oparams, out.params, jnp.bool_(False))
     scores = np.asarray(r_sel, np.float64).mean(axis=1)
     best = int(np.argmax(scores))
     pick = lambda x: x[best]
-    train_frames = int(np.asarray(out.metrics["base_steps"], np.int64).sum())
     return (jax.tree.map(pick, out.params), jax.tree.map(pick, out.metrics), train_frames, _steps(n_sel),
-            tuple(float(x) for x in scores), best)
+            tuple(float(x) for x in scores), best, False)
 
 
 def brax_arguments(config: EvaluationConfig) -> dict:

@@ -496,6 +496,7 @@ def make_train(
     env: Any,
     env_params: Any,
     network: Any,
+    race_axis: str | None = None,
 ) -> Callable[..., TrainOutput]:
     """Build the PPO training function.
 
@@ -504,6 +505,14 @@ def make_train(
         env: environment with the hypejax/gymnax-1.0 API (see module doc).
         env_params: its params (closed over).
         network: flax module, ``apply(params, obs[obs_dim]) -> (logits[A], value[])``.
+        race_axis: with ``config.stop_return``, the name of a ``jax.vmap``
+            axis over independent runs that race: every run stops after the
+            first update at which any of them passes its stop test, and
+            ``metrics["won"]`` marks, per run, the update at which it
+            passed. Runs that lose the race are cut where the winner stops,
+            so N runs cost N times the winner's steps. ``train`` must then be
+            called under ``jax.vmap(..., axis_name=race_axis)``. None: each
+            run stops on its own.
 
     Returns:
         ``train(key, hparams=None, init_params=None) -> TrainOutput``, pure and
@@ -511,6 +520,8 @@ def make_train(
         floats overriding the config's; ``init_params`` optionally starts from
         given network parameters instead of ``network.init``.
     """
+    if race_axis is not None and config.stop_return is None:
+        raise ValueError("make_train: runs race to PPOConfig.stop_return; race_axis needs stop_return set")
     init_runner, rollout = make_rollout(config, env, env_params, network)
     cfg = config
     apply_batch = jax.vmap(network.apply, in_axes=(None, 0))
@@ -634,7 +645,7 @@ def make_train(
             (params, _, _), metrics = jax.lax.scan(update_step, carry, xs)
             total_steps = jnp.asarray(cfg.num_updates * cfg.batch_size, jnp.int32)
         else:
-            (params, _, _), metrics = _scan_until_return(update_step, carry, xs, cfg)
+            (params, _, _), metrics = _scan_until_return(update_step, carry, xs, cfg, race_axis)
             total_steps = metrics["env_steps"][-1]
         fin = metrics["finite"]
         first_bad = jnp.where(fin.all(), -1, jnp.argmin(fin)).astype(jnp.int32)
@@ -650,12 +661,15 @@ def make_train(
     return train
 
 
-def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfig) -> tuple[Any, dict]:
+def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfig,
+                       race_axis: str | None = None) -> tuple[Any, dict]:
     """``lax.scan(update_step, carry, xs)`` that skips every update after the
-    one at which ``cfg.stop_return`` is reached (see :class:`PPOConfig`).
+    one at which ``cfg.stop_return`` is reached (see :class:`PPOConfig`), by
+    this run or, with ``race_axis``, by any run on that vmap axis.
 
     A skipped update leaves the carry unchanged and reports zeros
-    (``base_steps`` 0, ``finite`` True); ``metrics["stopped"]`` marks it and
+    (``base_steps`` 0, ``finite`` True); ``metrics["stopped"]`` marks it,
+    ``metrics["won"]`` the update at which this run passed the stop test, and
     ``env_steps`` counts only the updates that ran."""
     k = cfg.stop_episodes
     out_shape = jax.eval_shape(update_step, carry, jax.tree.map(lambda x: x[0], xs))[1]
@@ -679,8 +693,10 @@ def _scan_until_return(update_step: Callable, carry: Any, xs: Any, cfg: PPOConfi
         again = confirming & (fresh_r >= cfg.stop_return * fresh_n)
         passed = jnp.where(first | again, passed + 1, jnp.where(confirming, 0, passed))
         fresh_r, fresh_n = jnp.where(confirming, 0.0, fresh_r), jnp.where(confirming, 0, fresh_n)
-        m = dict(m, stopped=stopped)
-        return (inner, win_r, win_n, fresh_r, fresh_n, passed, stopped | (passed >= cfg.stop_windows)), m
+        won = ~stopped & (passed >= cfg.stop_windows)
+        m = dict(m, stopped=stopped, won=won)
+        done = won if race_axis is None else jax.lax.pmax(won.astype(jnp.int32), race_axis) > 0
+        return (inner, win_r, win_n, fresh_r, fresh_n, passed, stopped | done), m
 
     init = (carry, jnp.zeros(k, jnp.float32), jnp.zeros(k, jnp.int32), jnp.zeros((), jnp.float32),
             jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), bool))

@@ -579,10 +579,14 @@ def evaluate(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
             diff=np.asarray(causal.diff).tolist(), passed=np.asarray(causal.passed).tolist(), confirmed=confirmed,
             **({} if reward else {"policy_classes": [dict(r) for r in res.ladder],
                                   "purity": res.summary()["purity"]}),
-            **({"seed_scores": _rounded(res.seed_scores, 5), "seed_kept": res.seed_kept} if res.seed_scores else {}),
+            **({"seed_scores": _rounded(res.seed_scores, 5), "seed_kept": res.seed_kept, "seed_won": res.seed_won}
+               if res.seed_scores else {}),
             wall_s=round(time.perf_counter() - t0, 2))
     near = f" (near {cand.partner})" if reward else ""
-    if res.seed_scores:
+    if res.seed_won:
+        out.say(f"evaluation {cand.source} -> {target['target']}: {len(res.seed_scores)} PPO runs raced to the stop "
+                f"return; run {res.seed_kept} passed first (at update {int(res.seed_scores[res.seed_kept])}) and is kept")
+    elif res.seed_scores:
         out.say(f"evaluation {cand.source} -> {target['target']}: {len(res.seed_scores)} PPO runs score "
                 f"{_rounded(res.seed_scores, 4)} on the selection episodes; run {res.seed_kept} kept")
     if stopped_at is not None:

@@ -198,6 +198,31 @@ def test_seeds_learn_independent_runs_charge_them_all_and_keep_the_best(pusher, 
         ev.EvaluationConfig(learner="es", seeds=2)
 
 
+def test_raced_runs_keep_the_first_to_pass_and_charge_only_the_steps_run(pusher):
+    env, params = pusher
+    params = params.replace(max_steps_in_episode=8)  # episodes that finish within an update
+    ppo = dataclasses.replace(TINY.ppo, total_timesteps=4 * TINY.ppo.batch_size, stop_episodes=1)
+    args = (env, params, H.hierarchy(5), pe.primitive_actions(), pe.state_slice(0), GRIPPER)
+    # A return every run reaches: all pass at the same update, the lowest index wins, no selection episodes.
+    easy = dataclasses.replace(TINY, seeds=3, race=True, ppo=dataclasses.replace(ppo, stop_return=-1.0))
+    res = ev.learn_option_set(jax.random.key(0), *args, easy)
+    at = np.asarray(res.seed_scores)
+    assert res.seed_won and res.seed_kept == 0 and (at == at[0]).all() and at[0] < ppo.num_updates - 1
+    assert res.train_frames == 3 * (int(at[0]) + 1) * ppo.batch_size
+    assert res.eval_frames == 2 * TINY.eval_envs * TINY.eval_steps
+    assert res.metrics["stopped"].shape == (ppo.num_updates,) and res.metrics["stopped"][-1]
+    # One nobody reaches: the best on the selection episodes, as for seeds without a race.
+    never = dataclasses.replace(easy, ppo=dataclasses.replace(ppo, stop_return=1e6))
+    lost = ev.learn_option_set(jax.random.key(0), *args, never)
+    plain = ev.learn_option_set(jax.random.key(0), *args, dataclasses.replace(never, race=False))
+    assert not lost.seed_won and lost.seed_scores == plain.seed_scores and lost.seed_kept == plain.seed_kept
+    assert lost.frames == plain.frames == (3 * ppo.num_updates * ppo.batch_size
+                                           + (3 + 2) * TINY.eval_envs * TINY.eval_steps)
+    for bad in (dict(seeds=1, ppo=easy.ppo), dict(seeds=2, ppo=ppo)):
+        with pytest.raises(ValueError, match="race"):
+            dataclasses.replace(TINY, race=True, **bad)
+
+
 def test_retry_failed_relearns_exactly_the_failed_heads(pusher):
     env, params = pusher
     # 96 training steps: some option fails here, and a third of them is one PPO rollout.

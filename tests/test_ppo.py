@@ -426,6 +426,33 @@ def test_an_unreached_stop_return_trains_the_whole_budget(cartpole):
     assert "stopped" not in full.metrics
 
 
+def test_runs_that_race_all_stop_where_the_first_passes(early_target):
+    env, params, net, _, _, _, target = early_target
+    cfg = dataclasses.replace(STOP_BASE, stop_return=target, stop_episodes=8)
+    keys = jax.random.split(jax.random.PRNGKey(11), 3)
+    # Each run alone, without a stop: where it would pass the stop test.
+    solo = jax.jit(jax.vmap(make_train(STOP_BASE, env, params, net)))(keys)
+    ms = jax.tree.map(np.asarray, solo.metrics)
+    alone = [_first_reached(ms["mean_return"][i], ms["episodes"][i], target, 8) for i in range(3)]
+    alone = [STOP_BASE.num_updates if u is None else u for u in alone]
+    first = min(alone)
+    assert first < STOP_BASE.num_updates - 1 and len(set(alone)) > 1, alone
+    race = jax.jit(jax.vmap(make_train(cfg, env, params, net, race_axis="race"), axis_name="race"))(keys)
+    r = jax.tree.map(np.asarray, race.metrics)
+    for i in range(3):
+        # Up to the winner's update each run is its own run; after it nothing runs.
+        np.testing.assert_allclose(r["mean_return"][i, : first + 1], ms["mean_return"][i, : first + 1], rtol=1e-5)
+        np.testing.assert_array_equal(r["stopped"][i], np.arange(STOP_BASE.num_updates) > first)
+        np.testing.assert_array_equal(r["won"][i], (np.arange(STOP_BASE.num_updates) == first) & (alone[i] == first))
+    assert int(r["base_steps"].sum()) == 3 * (first + 1) * STOP_BASE.batch_size
+    # Without the race each run stops at its own update.
+    own = jax.tree.map(np.asarray, jax.jit(jax.vmap(make_train(cfg, env, params, net)))(keys).metrics)
+    for i in range(3):
+        assert int((~own["stopped"][i]).sum()) == min(alone[i] + 1, STOP_BASE.num_updates)
+    with pytest.raises(ValueError, match="race_axis needs stop_return"):
+        make_train(STOP_BASE, env, params, net, race_axis="race")
+
+
 # ------------------------------------------------------------ NaN checks
 def test_nonfinite_loss_flagged_and_named(small):
     _, one, batch = small
