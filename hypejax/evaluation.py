@@ -1006,20 +1006,17 @@ def _best_of_seeds(progs: dict, net: Any, key: jax.Array, oparams: Any, init_par
     out = progs["train_race" if config.race else "train_seeds"](k_train, oparams, inits)
     check_finite(out, f"option set {config.name!r} (PPO, {n} seeds)")
     train_frames = int(np.asarray(out.metrics["base_steps"], np.int64).sum())
-    if config.race:
-        won = np.asarray(out.metrics["won"])  # [n, updates]
-        if won.any():
-            at = np.where(won.any(axis=1), won.argmax(axis=1), -1)
-            best = int(np.flatnonzero(at >= 0)[0])
-            pick = lambda x: x[best]
-            return (jax.tree.map(pick, out.params), jax.tree.map(pick, out.metrics), train_frames, 0,
-                    tuple(float(a) for a in at), best, True)
-    r_sel, _, _, n_sel, _ = progs["measure_seeds"](k_sel, oparams, out.params, jnp.bool_(False))
-    scores = np.asarray(r_sel, np.float64).mean(axis=1)
-    best = int(np.argmax(scores))
+    won = np.asarray(out.metrics["won"]) if config.race else np.zeros((n, 1), bool)  # [n, updates]
+    if won.any():
+        at = np.where(won.any(axis=1), won.argmax(axis=1), -1)
+        best, scores, sel_frames = int(np.flatnonzero(at >= 0)[0]), tuple(float(a) for a in at), 0
+    else:
+        r_sel, _, _, n_sel, _ = progs["measure_seeds"](k_sel, oparams, out.params, jnp.bool_(False))
+        per_run = np.asarray(r_sel, np.float64).mean(axis=1)
+        best, scores, sel_frames = int(np.argmax(per_run)), tuple(float(x) for x in per_run), _steps(n_sel)
     pick = lambda x: x[best]
-    return (jax.tree.map(pick, out.params), jax.tree.map(pick, out.metrics), train_frames, _steps(n_sel),
-            tuple(float(x) for x in scores), best, False)
+    return (jax.tree.map(pick, out.params), jax.tree.map(pick, out.metrics), train_frames, sel_frames,
+            scores, best, bool(won.any()))
 
 
 def brax_arguments(config: EvaluationConfig) -> dict:
