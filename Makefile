@@ -28,8 +28,19 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --durations=20 tests
 
+# One process per slow test: the whole slow suite in one process reproducibly
+# segfaults inside XLA's compiler after ~18 tests (each test passes alone), and
+# a test in its own process cannot inherit another test's compiled state.
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow tests
+	@set -f; ids=$$($(PY) -m pytest -q -m slow --collect-only tests) || exit 1; \
+	ids=$$(echo "$$ids" | grep '::'); [ -n "$$ids" ] || { echo "no slow tests collected"; exit 1; }; \
+	n=0; failed=""; \
+	for t in $$ids; do \
+	  n=$$((n + 1)); echo "== [$$n] $$t"; \
+	  $(PY) -m pytest -q -m slow "$$t" || failed="$$failed $$t"; \
+	done; \
+	if [ -n "$$failed" ]; then echo "failed:$$failed" | tr ' ' '\n'; exit 1; fi; \
+	echo "all $$n slow tests passed"
 
 bench: $(BSTAMP)
 	$(TWO_DEVICES) $(PY) -m benchmarks.envs
