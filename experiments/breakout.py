@@ -25,7 +25,7 @@ decided by the paper's tests) and writes to the run directory:
                            records how the test score was measured, which
                            ``hypejax.load_policy`` reads).
 
-With ``--seeds`` each seed runs into ``OUT/seed<N>`` and ``OUT/seeds.md``,
+With ``--seeds`` each seed runs in a fresh process into ``OUT/seed<N>`` and ``OUT/seeds.md``,
 ``seeds.json`` and ``seeds.png`` give every seed's frames and test score,
 their median and range.
 
@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import sys
 import time
 from pathlib import Path
@@ -89,7 +90,7 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     seeds = ap.add_mutually_exclusive_group()
     seeds.add_argument("--seed", type=cli.count(0), default=0, help="base PRNG seed of the run")
     seeds.add_argument("--seeds", type=cli.seed_list, default=None, metavar="LIST",
-                       help="run these seeds one after the other (e.g. 0-4 or 0,2,7), each into "
+                       help="run these seeds one after the other (e.g. 0-4 or 0,2,7), each in a fresh process into "
                             "OUT/seed<N>, and write OUT/seeds.md, seeds.json and seeds.png over them "
                             f"(default OUT: runs/{env_key}[-quick]-seeds)")
     ap.add_argument("--out", type=Path, default=None,
@@ -491,29 +492,49 @@ def run_seeds(args, env_key: str, method: str, config: loop.HyPEConfig, score_me
     and ``seeds.png``: every seed's frames and test score, their median and
     range). Returns the run's results, or ``{"runs": [...], **aggregate}``.
     Compiled programs are kept in and loaded from ``--xla-cache``
-    (:func:`hypejax.runs.compilation_cache`)."""
-    with runs.compilation_cache(None if args.no_xla_cache else args.xla_cache):
-        return _run_seeds(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
+    (:func:`hypejax.runs.compilation_cache`).
 
-
-def _run_seeds(args, env_key, method, config, score_metric, test_games, test_steps, title, out) -> dict:
+    Each of ``--seeds`` runs in a fresh process of its own (``spawn``), one
+    after the other, and gives the results a ``--seed N`` run gives: a
+    process that ran several pixel seeds kept growing, even with its
+    compiled programs dropped between seeds, until its fourth seed was
+    killed for memory on a 24 GiB machine."""
     if args.seeds is None:
-        return run_experiment(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
+        return _one_seed(args, env_key, method, config, score_metric, test_games, test_steps, title, out,
+                         _cache_options())
     done = []
+    ctx = multiprocessing.get_context("spawn")
     for seed in args.seeds:
         if not args.quiet:
             print(f"[{env_key}] seed {seed} ({len(done) + 1} of {len(args.seeds)}) -> {out / f'seed{seed}'}",
                   flush=True)
         one = argparse.Namespace(**dict(vars(args), seed=seed, seeds=None))
-        done.append(run_experiment(one, env_key, method, config, score_metric, test_games, test_steps, title,
-                                   out / f"seed{seed}"))
-        loop.release_compiled()
+        with ctx.Pool(1) as pool:
+            done.append(pool.apply(_one_seed, (one, env_key, method, config, score_metric, test_games,
+                                               test_steps, title, out / f"seed{seed}", _cache_options())))
     agg = write_seed_table(out, done, title)
     if not args.quiet:
         print(f"[{env_key}] {len(done)} seeds: test score median {agg['score']['median']:.3f} "
               f"[{agg['score']['min']:.3f}, {agg['score']['max']:.3f}], frames median {agg['frames']['median']:,.0f}; "
               f"wrote {out}/seeds.md, seeds.json, seeds.png", flush=True)
     return dict(agg, runs=done)
+
+
+_CACHE_OPTIONS = ("jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
+
+
+def _cache_options() -> dict:
+    """The persistent cache's thresholds as this process has them: a spawned
+    seed starts from jax's defaults and is given these."""
+    return {name: getattr(jax.config, name) for name in _CACHE_OPTIONS}
+
+
+def _one_seed(args, env_key, method, config, score_metric, test_games, test_steps, title, out,
+              cache_options: dict) -> dict:
+    for name, value in cache_options.items():
+        jax.config.update(name, value)
+    with runs.compilation_cache(None if args.no_xla_cache else args.xla_cache):
+        return run_experiment(args, env_key, method, config, score_metric, test_games, test_steps, title, out)
 
 
 def write_seed_table(out: Path, runs: list[dict], title: str) -> dict:

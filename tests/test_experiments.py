@@ -279,11 +279,23 @@ def test_full_pusher_loop_from_pixels_reaches_the_reward_level(tmp_path):
     assert res["score"] >= 0.5, res["score"]
 
 
-def test_seeds_runs_each_seed_and_writes_one_aggregate_table(tmp_path):
+def test_seeds_runs_each_seed_in_a_process_of_its_own_and_writes_one_aggregate_table(tmp_path, monkeypatch):
+    from experiments import breakout
+
+    short = ["--quick", "--max-stages", "1", "--test-games", "2", "--quiet"]
+    alone = pusher.main(short + ["--seed", "2", "--out", str(tmp_path / "alone"), "--xla-cache", str(tmp_path / "x1")])
+
+    def here(*a, **k):
+        raise AssertionError("a seed of --seeds ran in the calling process")
+
+    # The seeds run in spawned processes, which import the module afresh: this one is never called.
+    monkeypatch.setattr(breakout, "run_experiment", here)
     out = tmp_path / "many"
-    agg = pusher.main(["--quick", "--seeds", "0,2", "--out", str(out), "--max-stages", "1", "--test-games", "2",
-                       "--quiet", "--xla-cache", str(tmp_path / "xla")])
+    agg = pusher.main(short + ["--seeds", "0,2", "--out", str(out), "--xla-cache", str(tmp_path / "xla")])
     assert agg["seeds"] == [0, 2] and [r["seed"] for r in agg["runs"]] == [0, 2]
+    # ... and give what a --seed run gives.
+    assert {k: agg["runs"][1][k] for k in ("frames", "score", "curve", "levels")} == \
+        {k: alone[k] for k in ("frames", "score", "curve", "levels")}
     for seed in (0, 2):
         assert json.loads((out / f"seed{seed}" / "results.json").read_text())["seed"] == seed
     saved = json.loads((out / "seeds.json").read_text())
