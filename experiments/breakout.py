@@ -500,8 +500,7 @@ def run_seeds(args, env_key: str, method: str, config: loop.HyPEConfig, score_me
     compiled programs dropped between seeds, until its fourth seed was
     killed for memory on a 24 GiB machine."""
     if args.seeds is None:
-        return _one_seed(args, env_key, method, config, score_metric, test_games, test_steps, title, out,
-                         _cache_options())
+        return _one_seed(args, env_key, method, config, score_metric, test_games, test_steps, title, out, {})
     done = []
     ctx = multiprocessing.get_context("spawn")
     for seed in args.seeds:
@@ -531,6 +530,8 @@ def _cache_options() -> dict:
 
 def _one_seed(args, env_key, method, config, score_metric, test_games, test_steps, title, out,
               cache_options: dict) -> dict:
+    """:func:`run_experiment` inside ``--xla-cache``, after setting ``cache_options``
+    (:func:`_cache_options` of the parent, for a spawned seed; ``{}`` in the calling process)."""
     for name, value in cache_options.items():
         jax.config.update(name, value)
     with runs.compilation_cache(None if args.no_xla_cache else args.xla_cache):
