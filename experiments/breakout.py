@@ -86,7 +86,7 @@ def parser(description: str, env_key: str) -> argparse.ArgumentParser:
     """The command line shared by the HyPE experiments (``env_key`` names the
     default run directory ``runs/<env_key>[-quick]-seed<N>``)."""
     ap = argparse.ArgumentParser(description=cli.plain(description), formatter_class=_Help)
-    ap.add_argument("--quick", action="store_true", help="small budgets: a few minutes on a 2-core CPU")
+    ap.add_argument("--quick", action="store_true", help="small budgets: 1-7 minutes on a 2-core CPU (the pusher from pixels: ~25)")
     seeds = ap.add_mutually_exclusive_group()
     seeds.add_argument("--seed", type=cli.count(0), default=0, help="base PRNG seed of the run")
     seeds.add_argument("--seeds", type=cli.seed_list, default=None, metavar="LIST",

@@ -45,7 +45,6 @@ __all__ = [
     "BREAKOUT_LOOP_QUICK",
     "PUSHER_LOOP",
     "PUSHER_LOOP_QUICK",
-    "PUSHER_PIXELS_QUICK",
     "overlay",
     "full",
     "quick",
@@ -333,7 +332,10 @@ PUSHER_LOOP = HyPEConfig(
 # too weak for the reward option over them to pass Eq. (8) (0.0014
 # successes per step against random's 0.0005, eps 0.001); on 200k it
 # passes. The stop score is the full preset's: below it, one block option
-# held throughout ("push up") already ends the loop.
+# held throughout ("push up") already ends the loop. From pixels the same
+# budgets show the same chain in ~25 min, most of it PPO on the CNNs'
+# readouts; the old pixel budgets (2k-frame records) never reached the
+# reward level.
 PUSHER_LOOP_QUICK = {
     "random_frames": 1000,
     # One record: in 10k chunks (30k for the block, 10k for the reward) seed
@@ -350,21 +352,6 @@ PUSHER_LOOP_QUICK = {
     "score_envs": 8,
     "frame_budget": 800_000,
     "max_iterations": 3,
-}
-# From pixels a full seed takes ~30 min on 2 cores (most of it PPO on the
-# CNNs' readouts and the searches on D): the quick pixel run keeps small
-# records and budgets, which exercise each stage without passing the block
-# or reward level.
-PUSHER_PIXELS_QUICK = {
-    "record_frames": 2000,
-    "proposal.1.min_count": 10,
-    "evaluation.1.ppo.total_timesteps": 16_384, "evaluation.1.eval_envs": 4, "evaluation.1.eval_steps": 200,
-    "reward_evaluation.ppo.total_timesteps": 8192, "reward_evaluation.ppo.num_envs": 8,
-    "reward_evaluation.ppo.num_steps": 32, "reward_evaluation.eval_envs": 4, "reward_evaluation.eval_steps": 300,
-    "reward_threshold": 0.5,
-    "score_batch": 2,
-    "score_envs": 4,
-    "frame_budget": 80_000,
 }
 # The gripper is found from 2,000 random frames in ~15 s, so its search is
 # restarted while its F1 is below 0.8: a gripper found at a lower F1 can be
@@ -418,7 +405,9 @@ def full(env: str = "breakout", perception: str | None = None) -> HyPEConfig:
 
 
 def quick(env: str = "breakout", perception: str | None = None) -> HyPEConfig:
-    """:func:`full` with the quick overlay: a few minutes on a 2-core CPU."""
+    """:func:`full` with the quick overlay: a few minutes on a 2-core CPU (the
+    pusher from pixels ~25: the quick state budgets, each object found from
+    84x84 frames, so that it shows the same chain)."""
     return _preset(env, perception, quick=True)
 
 
@@ -435,6 +424,4 @@ def _preset(env: str, perception: str | None, quick: bool) -> HyPEConfig:
         config = overlay(config, quick_overlay)
     if key == "pusher" and perception == "pixels":
         config = overlay(config, PUSHER_PIXELS)
-        if quick:
-            config = overlay(config, PUSHER_PIXELS_QUICK)
     return config

@@ -209,10 +209,17 @@ def test_quick_preset_to_the_end(tmp_path, mod, env_key, extra):
     assert recs[-1]["event"] == "finished"
     perception = "pixels" if extra else None
     assert res["frames"] <= 2 * presets.quick(env_key, perception).frame_budget
-    if env_key == "pusher" and not extra:
-        # The chain a user is promised: gripper, block, then the reward object.
+    if env_key == "pusher":
+        # The chain a user is promised: gripper, block, then the reward object
+        # (from pixels, the objects the CNNs found, graded against ground
+        # truth here only).
         added = [r["object"] for r in recs if r["event"] == "added"]
-        assert added == ["s0", "s2", "reward"], added
+        if not extra:
+            assert added == ["s0", "s2", "reward"], added
+        else:
+            assert added == ["obj1", "obj2", "reward"], added
+            graded = {g["object"]: g["matches"] for g in res["grading"]}
+            assert (graded["obj1"], graded["obj2"]) == ("gripper", "block"), res["grading"]
     check_test_score_reproduced(out)
 
 
