@@ -83,6 +83,7 @@ __all__ = [
     "discover_masked",
     "learned_template",
     "foreground_fraction",
+    "moving_steps",
     "BALL_SEARCH",
     "REWARD_PARTNER_SEARCH",
     "CHANGES",
@@ -135,6 +136,15 @@ class DiscoveryConfig:
             in at least this fraction of the valid frames, else it is not
             taken (0 = no test). An object that rests may be part of the
             background: searches with given changes use 0.
+        min_moves: a found extractor's readout must move (> 0.5 px since
+            the frame before) on at least this many of D's valid steps
+            (:func:`moving_steps`), else it is not taken (0 = no test;
+            applied where ``min_foreground`` is). Eq. (4)'s F1 over a readout
+            that rests and moves a handful of times rests on those few
+            events: a readout on the pusher's resting target, moved on 30
+            steps of a 61k-frame D, scored F1 0.79 from the block; the block
+            itself moved on ~330 steps of the 31k it was found in, ~950 of
+            100k (RESULTS.md). Searches with given changes use 0.
         foreground_input: the CNN sees the frame minus the background (the
             scene behind the learned objects), signed, instead of the frame
             (:func:`hypejax.extractors.preprocess`): walls and bricks give
@@ -217,6 +227,7 @@ class DiscoveryConfig:
     changes: str = "motion"
     change_weight: float = 1.0
     min_foreground: float = 0.5
+    min_moves: int = 100
     foreground_input: bool = False
     unsteady: float = 0.0
     refine: int = 0
@@ -253,10 +264,10 @@ class DiscoveryConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"DiscoveryConfig.{name} must be an int >= {lo}, got {v!r}")
-        for name in ("refine", "match_radius"):
+        for name, unit in (("refine", " (px)"), ("match_radius", " (px)"), ("min_moves", " (steps)")):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0 (px), got {v!r}")
+                raise ValueError(f"DiscoveryConfig.{name} must be an int >= 0{unit}, got {v!r}")
         if not isinstance(self.f1_tolerance, int) or self.f1_tolerance < 0:
             raise ValueError(f"DiscoveryConfig.f1_tolerance must be an int >= 0, got {self.f1_tolerance!r}")
         if not (isinstance(self.change_weight, (int, float)) and np.isfinite(self.change_weight)
@@ -333,6 +344,7 @@ REWARD_PARTNER_SEARCH = DiscoveryConfig(
     # decides on the pair.
     change_weight=3.0,
     min_foreground=0.0,
+    min_moves=0,
     eps_f1=0.05,
     generations=40,
     window=64,
@@ -987,6 +999,30 @@ def foreground_fraction(
         step[1:] = np.linalg.norm(traj[1:] - traj[:-1], axis=1)
         use = use & (step > moving) & np.concatenate([[False], use[:-1]])
     return float(on[use].mean()) if use.any() else float("nan")
+
+
+def moving_steps(trajectory: Any, valid: Any = None, moving: float = 0.5) -> int:
+    """The number of steps in which a readout moved more than ``moving`` px
+    since the frame before.
+
+    Args:
+        trajectory: f32[T, 2] (row, col) px readouts; a non-finite one leaves
+            its two steps uncounted.
+        valid: bool[T] frames to count (None: all); a step needs both of its
+            frames valid, so none spans a reset.
+    """
+    traj = np.asarray(trajectory, np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 2:
+        raise ValueError(f"trajectory must have shape [T, 2], got {traj.shape}")
+    use = np.isfinite(traj).all(axis=1)
+    if valid is not None:
+        valid = np.asarray(valid, bool)
+        if valid.shape != use.shape:
+            raise ValueError(f"valid must have shape [T]=({len(use)},), got {valid.shape}")
+        use = use & valid
+    use = use[1:] & use[:-1]
+    step = np.linalg.norm(np.diff(np.where(np.isfinite(traj), traj, 0.0), axis=0), axis=1)
+    return int((use & (step > moving)).sum())
 
 
 def discover_masked(

@@ -358,6 +358,12 @@ def _discover_pixels(cfg, s, src_p, data, key) -> dict:
             if on < dconf.min_foreground:  # NaN (a readout that never moves) is not judged
                 found = False
                 extra["off_object"] = True
+        if found and dconf.min_moves > 0:
+            # A readout that rests and moves a handful of times can score a
+            # high F1 on those few events: no object found by its motion.
+            extra["moves"] = disc.moving_steps(res.trajectory, valid)
+            if extra["moves"] < dconf.min_moves:
+                found, extra["still"] = False, True
         if not (found and masked):
             break
         # A mask smaller than its object leaves rims of it in the frame, and

@@ -526,8 +526,30 @@ def test_foreground_fraction_sees_a_readout_beside_its_object():
         dc.foreground_fraction(on[:3], frames, bg)
 
 
+def test_moving_steps_counts_steps_within_episodes_only():
+    T = 101
+    traj = np.zeros((T, 2), np.float32)
+    traj[60:, 1] = 1.0  # one step of 1 px (59 -> 60)
+    assert dc.moving_steps(traj) == 1
+    traj[80:, 0] = 0.4  # below 0.5 px: no move
+    assert dc.moving_steps(traj) == 1
+    assert dc.moving_steps(traj, moving=0.3) == 2
+    valid = np.ones(T, bool)
+    valid[60] = False  # the step 59 -> 60 spans a reset
+    assert dc.moving_steps(traj, valid) == 0
+    traj[59] = np.nan  # its two steps are not counted
+    assert dc.moving_steps(traj) == 0
+    assert dc.moving_steps(np.cumsum(np.ones((T, 2)), axis=0)) == T - 1
+    assert dc.moving_steps(np.zeros((1, 2))) == 0
+    with pytest.raises(ValueError, match="trajectory"):
+        dc.moving_steps(np.zeros((T, 3)))
+    with pytest.raises(ValueError, match="valid"):
+        dc.moving_steps(traj, np.ones(T - 1, bool))
+
+
 def test_discovery_config_validates_refine_and_min_foreground():
-    for bad in ({"refine": -1}, {"refine": 1.5}, {"refine": True}, {"min_foreground": 1.5}, {"min_foreground": -0.1}):
+    for bad in ({"refine": -1}, {"refine": 1.5}, {"refine": True}, {"min_foreground": 1.5}, {"min_foreground": -0.1},
+                {"min_moves": -1}, {"min_moves": 1.5}, {"min_moves": True}):
         with pytest.raises(ValueError):
             dc.DiscoveryConfig(**bad)
 

@@ -624,7 +624,10 @@ class _Shifted:
 
 def _gripper_learned_from_pixels(**changes):
     """(ctx, state, data, gripper extractor, its params) after the gripper
-    level from pixels: 300 random frames, obj1 the 1/3-intensity centroid."""
+    level from pixels: 300 random frames, obj1 the 1/3-intensity centroid.
+    The block never moves in them: the searches' still-readout rule
+    (``min_moves``) is off unless ``changes`` sets it."""
+    changes.setdefault("discovery_primitive", dataclasses.replace(disc.PADDLE_SEARCH, min_moves=0))
     env, params = envs.make("Pusher-pixels")
     ctx = stages.Context(env, params, tiny_pusher(env_name="Pusher-pixels", perception="pixels", mask_size=(6, 11),
                                                   **changes))
@@ -657,6 +660,46 @@ def test_from_pixels_an_extractor_inside_a_learned_objects_mask_is_no_new_object
     s3, events = stages.discover(ctx, state, jax.random.key(1))
     assert s3.candidate is not None and s3.candidate.name == "obj2"
     assert [f for e, f in events if e == "discovery"][0]["inside_mask"]["obj1"] < 0.5
+
+
+def test_from_pixels_a_readout_that_barely_moves_is_no_object_found_by_motion(monkeypatch):
+    # Eq. (4)'s F1 over a readout that rests and moves a few times rests on
+    # those few events. The stage takes a found extractor only if it moves on
+    # at least min_moves of D's valid steps: the gripper, moving on ~185 of
+    # 300 random-play steps, is taken, the block, which never moves in them,
+    # is not, and neither is the gripper when min_moves asks for more.
+    from types import SimpleNamespace
+
+    search = dataclasses.replace(disc.PADDLE_SEARCH, min_moves=100)
+    ctx, state, d, grip, bg = _gripper_learned_from_pixels(discovery_primitive=search)
+    state = dataclasses.replace(state, objects=())  # the gripper is the object to find again
+
+    def found(fn):
+        p = pe.learned(fn, bg)
+        return lambda *a, **k: (SimpleNamespace(found=True, f1=0.8, loss=-0.8, best_loss=np.zeros(3),
+                                                best_f1=np.zeros(3), mean_loss=np.zeros(3),
+                                                trajectory=pe.positions(p, d.obs)), p)
+
+    def discovered(ctx, fn):
+        monkeypatch.setattr(disc, "discover_masked", found(fn))
+        s, events = stages.discover(ctx, state, jax.random.key(1))
+        return s, [f for e, f in events if e == "discovery"][0]
+
+    moves = disc.moving_steps(pe.positions(pe.learned(grip, bg), d.obs), rollouts.valid_steps(d.done))
+    assert 100 < moves < 299
+    s1, log = discovered(ctx, grip)
+    assert s1.candidate is not None and log["found"] and log["moves"] == moves and "still" not in log
+    s2, log = discovered(ctx, _IntensityCentroid(2.0 / 3.0))
+    assert s2.candidate is None and not log["found"] and log["still"] and log["moves"] == 0, log
+    more = stages.Context(ctx.env, ctx.env_params, dataclasses.replace(
+        ctx.config, discovery_primitive=dataclasses.replace(search, min_moves=moves + 1)))
+    s3, log = discovered(more, grip)
+    assert s3.candidate is None and log["still"]
+    # Off (0), the block is taken.
+    off = stages.Context(ctx.env, ctx.env_params, dataclasses.replace(
+        ctx.config, discovery_primitive=dataclasses.replace(search, min_moves=0)))
+    s4, log = discovered(off, _IntensityCentroid(2.0 / 3.0))
+    assert s4.candidate is not None and "moves" not in log
 
 
 def test_a_remnant_found_is_masked_and_the_source_searched_again(monkeypatch):
