@@ -136,15 +136,16 @@ class DiscoveryConfig:
             in at least this fraction of the valid frames, else it is not
             taken (0 = no test). An object that rests may be part of the
             background: searches with given changes use 0.
-        min_moves: a found extractor's readout must move (> 0.5 px since
-            the frame before) on at least this many of D's valid steps
-            (:func:`moving_steps`), else it is not taken (0 = no test;
-            applied where ``min_foreground`` is). Eq. (4)'s F1 over a readout
-            that rests and moves a handful of times rests on those few
-            events: a readout on the pusher's resting target, moved on 30
-            steps of a 61k-frame D, scored F1 0.79 from the block; the block
-            itself moved on ~330 steps of the 31k it was found in, ~950 of
-            100k (RESULTS.md). Searches with given changes use 0.
+        min_moves: a found extractor's readout, as the loop reads it (after
+            ``match_radius``), must move (> 0.5 px since the frame before) on
+            at least this many of D's valid steps (:func:`moving_steps`),
+            else it is not taken (0 = no test; applied where
+            ``min_foreground`` is). Eq. (4)'s F1 over a readout that rests
+            and moves a handful of times rests on those few events: a readout
+            on the pusher's resting target, moved on 29 steps of a 61k-frame
+            D, scored F1 0.79 from the block; the block itself moved on 331
+            steps of the 31k it was found in, 944 of 102k (RESULTS.md).
+            Searches with given changes use 0.
         foreground_input: the CNN sees the frame minus the background (the
             scene behind the learned objects), signed, instead of the frame
             (:func:`hypejax.extractors.preprocess`): walls and bricks give

@@ -272,16 +272,20 @@ def discover(ctx: Context, s: LoopState, key: jax.Array) -> tuple[LoopState, Eve
             target=name, wall_s=round(time.perf_counter() - t0, 2), **res["extra"])
     remnant, off = res["extra"].get("remnant_of"), res["extra"].get("off_object")
     on = res["extra"].get("on_foreground") or 0.0
+    still = res["extra"].get("still")
+    moves = f"its readout moves on {res['extra'].get('moves')} steps of D, fewer than min_moves"
     out.say(f"discovery from {src_name}: F1 {f1:.3f} vs eps_F1 {eps:.3f} -> "
             + (f"new object {name}" if found else
                f"it tracks {remnant} (inside its mask), no new object" if remnant else
                f"it reads out on the background in {1 - on:.0%} of frames, no new object" if off else
+               f"{moves}, no new object" if still else
                "no new object (Eq. 4)"))
     if found:
         return dataclasses.replace(s, candidate=Candidate("object", src_name, name, f1, res["perception"])), out
     out.log("abandon", source=src_name,
             why=f"the extractor tracks {remnant}, inside its mask" if remnant else
             f"the extractor reads out on the background in {1 - on:.0%} of frames" if off else
+            f"{moves} (the F1 rests on too few events)" if still else
             f"F1 {f1:.3f} <= eps_F1 {eps:.3f} (Eq. 4)")
     return _next_source(ctx, s, out, "discovery failed")
 
@@ -358,10 +362,14 @@ def _discover_pixels(cfg, s, src_p, data, key) -> dict:
             if on < dconf.min_foreground:  # NaN (a readout that never moves) is not judged
                 found = False
                 extra["off_object"] = True
+        tar = None
         if found and dconf.min_moves > 0:
             # A readout that rests and moves a handful of times can score a
-            # high F1 on those few events: no object found by its motion.
-            extra["moves"] = disc.moving_steps(res.trajectory, valid)
+            # high F1 on those few events: no object found by its motion. It
+            # is judged as the loop would see it (its readout matched to its
+            # appearance), not as the CNN's raw output.
+            tar = pe.positions(p, data.obs)
+            extra["moves"] = disc.moving_steps(tar, valid)
             if extra["moves"] < dconf.min_moves:
                 found, extra["still"] = False, True
         if not (found and masked):
@@ -369,7 +377,7 @@ def _discover_pixels(cfg, s, src_p, data, key) -> dict:
         # A mask smaller than its object leaves rims of it in the frame, and
         # those move as the object does: an extractor that stays inside a
         # learned object's mask box is that object again, not a new one.
-        tar = pe.positions(p, data.obs)
+        tar = pe.positions(p, data.obs) if tar is None else tar
         inside = remnant_fraction(tar, pos, cfg.mask_size, valid)
         extra["inside_mask"] = {n: round(float(f), 4) for n, f in zip(labels, inside)}
         if inside.max() <= 0.5:

@@ -683,7 +683,10 @@ def test_from_pixels_a_readout_that_barely_moves_is_no_object_found_by_motion(mo
     def discovered(ctx, fn):
         monkeypatch.setattr(disc, "discover_masked", found(fn))
         s, events = stages.discover(ctx, state, jax.random.key(1))
-        return s, [f for e, f in events if e == "discovery"][0]
+        log = [f for e, f in events if e == "discovery"][0]
+        if not log["found"]:
+            assert "fewer than min_moves" in [f for e, f in events if e == "abandon"][0]["why"]
+        return s, log
 
     moves = disc.moving_steps(pe.positions(pe.learned(grip, bg), d.obs), rollouts.valid_steps(d.done))
     assert 100 < moves < 299
