@@ -996,10 +996,17 @@ def foreground_fraction(
         on[t:t + n] = (np.abs(patch - bg[rr[:, :, None], cc[:, None, :]]) > tol).any(axis=(1, 2))
     use = ok if valid is None else ok & np.asarray(valid, bool)
     if moving is not None:
-        step = np.zeros(T)
-        step[1:] = np.linalg.norm(traj[1:] - traj[:-1], axis=1)
-        use = use & (step > moving) & np.concatenate([[False], use[:-1]])
+        use = _moved(traj, use, moving)
     return float(on[use].mean()) if use.any() else float("nan")
+
+
+def _moved(traj: np.ndarray, use: np.ndarray, moving: float) -> np.ndarray:
+    """bool[T]: frame t is usable, so is frame t-1, and the readout moved
+    more than ``moving`` px between them (frame 0: False). ``traj`` holds
+    finite values wherever ``use`` is True."""
+    step = np.zeros(len(traj))
+    step[1:] = np.linalg.norm(traj[1:] - traj[:-1], axis=1)
+    return use & (step > moving) & np.concatenate([[False], use[:-1]])
 
 
 def moving_steps(trajectory: Any, valid: Any = None, moving: float = 0.5) -> int:
@@ -1015,15 +1022,14 @@ def moving_steps(trajectory: Any, valid: Any = None, moving: float = 0.5) -> int
     traj = np.asarray(trajectory, np.float64)
     if traj.ndim != 2 or traj.shape[1] != 2:
         raise ValueError(f"trajectory must have shape [T, 2], got {traj.shape}")
-    use = np.isfinite(traj).all(axis=1)
+    ok = np.isfinite(traj).all(axis=1)
+    use = ok
     if valid is not None:
         valid = np.asarray(valid, bool)
         if valid.shape != use.shape:
             raise ValueError(f"valid must have shape [T]=({len(use)},), got {valid.shape}")
         use = use & valid
-    use = use[1:] & use[:-1]
-    step = np.linalg.norm(np.diff(np.where(np.isfinite(traj), traj, 0.0), axis=0), axis=1)
-    return int((use & (step > moving)).sum())
+    return int(_moved(np.where(ok[:, None], traj, 0.0), use, moving).sum())
 
 
 def discover_masked(
